@@ -1,0 +1,77 @@
+"""The `acot` command. Thin: each verb parses its flags with tyro and calls one function of the package."""
+
+from __future__ import annotations
+
+import sys
+from collections.abc import Callable
+from typing import Literal
+
+import tyro
+
+from acot.config import PRESETS
+
+
+def params(size: Literal["paper", "tiny"] = "paper", presets: tuple[str, ...] = ()) -> None:
+    """Parameter counts of the presets (built on the meta device: no memory is allocated)."""
+    from acot.sizes import params_table
+
+    print(params_table(list(presets) or list(PRESETS), size))
+
+
+def presets() -> None:
+    """List the model presets."""
+    for name, (doc, _) in PRESETS.items():
+        print(f"{name:28s} {doc}")
+
+
+def demo(steps: int = 150, batch: int = 8, seed: int = 0) -> None:
+    """Smoke demo: train tiny pi0.5 and tiny ACoT on synthetic data, sample, and print a results table."""
+    from acot.demo import run_demo
+
+    print(run_demo(steps=steps, batch=batch, seed=seed))
+
+
+def bench_latency(
+    size: Literal["paper", "tiny"] = "tiny",
+    device: str = "cpu",
+    dtype: Literal["float32", "bfloat16"] = "float32",
+    runs: int = 20,
+    warmup: int = 3,
+) -> None:
+    """Median sample_actions latency of baseline / +EAR / +IAR / +EAR+IAR and the ratio to the baseline."""
+    import torch
+
+    from acot.eval.latency import latency_table, measure_latency
+
+    rows = measure_latency(size=size, device=device, dtype=getattr(torch, dtype), runs=runs, warmup=warmup)
+    print(latency_table(rows))
+
+
+COMMANDS: dict[str, Callable[..., None]] = {"params": params, "presets": presets, "demo": demo}
+BENCH: dict[str, Callable[..., None]] = {"latency": bench_latency}
+
+
+def _usage() -> str:
+    verbs = ", ".join([*COMMANDS, *(f"bench {b}" for b in BENCH)])
+    return f"usage: acot COMMAND [--help]; commands: {verbs}"
+
+
+def main(argv: list[str] | None = None) -> None:
+    argv = sys.argv[1:] if argv is None else argv
+    if not argv or argv[0] in ("-h", "--help"):
+        print(_usage())
+        return
+    verb, rest = argv[0], argv[1:]
+    if verb == "bench":
+        if not rest or rest[0] not in BENCH:
+            raise SystemExit(f"acot bench: choose one of {', '.join(BENCH)}")
+        fn, rest, prog = BENCH[rest[0]], rest[1:], f"acot bench {rest[0]}"
+    elif verb in COMMANDS:
+        fn, prog = COMMANDS[verb], f"acot {verb}"
+    else:
+        raise SystemExit(f"acot: unknown command {verb!r}\n{_usage()}")
+    tyro.cli(fn, args=rest, prog=prog)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,325 @@
+"""Frozen model configs and the named presets of the paper's ablations.
+
+Sizes are config, not code: every preset exists at a "paper" size (SigLIP So400m/14 + Gemma 2B + Gemma-300M
+experts, the numbers of the paper's Sec. 4.1) and a "tiny" size that trains on two CPU cores. A preset is a
+function of the size; `make_config(name, size)` is the one entry point, and `dataclasses.replace` (or the CLI's
+overrides) changes any field of the result.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Literal
+
+IARVariant = Literal["query", "attention_pooling", "downsample"]
+TimeConditioning = Literal["adarms", "concat"]
+SizeName = Literal["paper", "tiny"]
+
+
+def _positive(obj: object, *names: str) -> None:
+    for name in names:
+        value = getattr(obj, name)
+        if not isinstance(value, int) or value <= 0:
+            raise ValueError(f"{type(obj).__name__}.{name} must be a positive integer, got {value!r}")
+
+
+@dataclass(frozen=True)
+class VisionConfig:
+    """SigLIP vision tower (transformers `SiglipVisionModel`, no pooling head, as in PaliGemma)."""
+
+    width: int = 1152
+    depth: int = 27
+    mlp_dim: int = 4304
+    num_heads: int = 16
+    patch_size: int = 14
+    image_size: int = 224
+
+    def __post_init__(self) -> None:
+        _positive(self, "width", "depth", "mlp_dim", "num_heads", "patch_size", "image_size")
+        if self.width % self.num_heads:
+            raise ValueError(f"VisionConfig.width={self.width} must be divisible by num_heads={self.num_heads}")
+        if self.image_size % self.patch_size:
+            raise ValueError(
+                f"VisionConfig.image_size={self.image_size} must be a multiple of patch_size={self.patch_size}"
+            )
+
+    @property
+    def tokens_per_image(self) -> int:
+        return (self.image_size // self.patch_size) ** 2
+
+
+@dataclass(frozen=True)
+class GemmaConfig:
+    """A Gemma decoder stack: the VLM's language model or an action expert.
+
+    The attention geometry (heads, kv_heads, head_dim) of an action expert must equal the VLM's, because expert
+    layer i concatenates its own keys/values with the cached keys/values of VLM layer i.
+    """
+
+    width: int = 2048
+    depth: int = 18
+    mlp_dim: int = 16384
+    num_heads: int = 8
+    num_kv_heads: int = 1
+    head_dim: int = 256
+    vocab_size: int = 257152  # only read for the VLM (token embedding); the PaliGemma tokenizer's size
+
+    def __post_init__(self) -> None:
+        _positive(self, "width", "depth", "mlp_dim", "num_heads", "num_kv_heads", "head_dim", "vocab_size")
+        if self.num_heads % self.num_kv_heads:
+            raise ValueError(
+                f"GemmaConfig.num_heads={self.num_heads} must be a multiple of num_kv_heads={self.num_kv_heads}"
+            )
+
+    @property
+    def kv_dim(self) -> int:
+        return self.num_kv_heads * self.head_dim
+
+
+# Gemma sizes used by pi0 / pi0.5 and the paper (Sec. 4.1, appendix Table "parameters and denoise steps").
+GEMMA_2B = GemmaConfig()
+GEMMA_300M = GemmaConfig(width=1024, depth=18, mlp_dim=4096)
+# Matched-parameter baselines of the appendix: a head as large as head + EAR together (~600M).
+GEMMA_600M = GemmaConfig(width=1536, depth=18, mlp_dim=6144)
+# EAR scaling of the appendix ("via adjusting hidden size").
+GEMMA_150M = GemmaConfig(width=640, depth=18, mlp_dim=2560)
+GEMMA_250M = GemmaConfig(width=896, depth=18, mlp_dim=3584)
+GEMMA_500M = GemmaConfig(width=1408, depth=18, mlp_dim=5632)
+
+TINY_VISION = VisionConfig(width=96, depth=2, mlp_dim=384, num_heads=4, patch_size=14, image_size=112)
+TINY_LLM = GemmaConfig(width=192, depth=4, mlp_dim=768, num_heads=4, num_kv_heads=1, head_dim=48, vocab_size=512)
+TINY_EXPERT = GemmaConfig(width=96, depth=4, mlp_dim=384, num_heads=4, num_kv_heads=1, head_dim=48)
+TINY_EXPERT_2X = GemmaConfig(width=144, depth=4, mlp_dim=576, num_heads=4, num_kv_heads=1, head_dim=48)
+
+
+@dataclass(frozen=True)
+class IARConfig:
+    """Implicit Action Reasoner (paper Sec. 3.3, Table "KV-cache interaction strategies")."""
+
+    variant: IARVariant = "downsample"
+    num_queries: int = 1  # M
+    dim: int = 128  # d' of the downsample variant
+    # Layers i and j share one set of projectors when i // share_every == j // share_every (1 = no sharing).
+    share_every: int = 1
+
+    def __post_init__(self) -> None:
+        _positive(self, "num_queries", "dim", "share_every")
+        if self.variant not in ("query", "attention_pooling", "downsample"):
+            raise ValueError(f"IARConfig.variant={self.variant!r}: choose 'query', 'attention_pooling' or 'downsample'")
+
+
+@dataclass(frozen=True)
+class TrajectoryConfig:
+    """One flow-matching trajectory: the EAR's coarse reference or the action head's chunk."""
+
+    horizon: int
+    shift: int  # frames between consecutive steps of the trajectory, relative to the demonstration
+    num_steps: int = 10  # Euler steps at inference
+
+    def __post_init__(self) -> None:
+        _positive(self, "horizon", "shift", "num_steps")
+
+    @property
+    def span(self) -> int:
+        """Frames of the demonstration this trajectory covers (the paper's "equivalent horizon")."""
+        return self.horizon * self.shift
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    vision: VisionConfig = field(default_factory=VisionConfig)
+    llm: GemmaConfig = GEMMA_2B
+    head_expert: GemmaConfig = GEMMA_300M
+    head: TrajectoryConfig = TrajectoryConfig(horizon=10, shift=1)
+    # EAR is on iff `ear_expert` is set.
+    ear_expert: GemmaConfig | None = GEMMA_300M
+    reference: TrajectoryConfig = TrajectoryConfig(horizon=15, shift=2)
+    # IAR is on iff `iar` is set.
+    iar: IARConfig | None = field(default_factory=IARConfig)
+    # "adarms": pi0.5 (time through adaptive RMSNorm, state as prompt text); "concat": pi0 (action+time MLP,
+    # continuous state token).
+    time_conditioning: TimeConditioning = "adarms"
+    image_keys: tuple[str, ...] = ("base_0_rgb", "left_wrist_0_rgb", "right_wrist_0_rgb")
+    action_dim: int = 32
+    state_dim: int = 32
+    max_token_len: int = 200
+    agp_num_heads: int = 8
+    loss_weight_ref: float = 0.5  # lambda_1
+    loss_weight_head: float = 0.5  # lambda_2
+    freeze_llm: bool = False
+
+    def __post_init__(self) -> None:
+        _positive(self, "action_dim", "state_dim", "max_token_len", "agp_num_heads")
+        if not self.image_keys:
+            raise ValueError("ModelConfig.image_keys is empty: the model needs at least one camera")
+        if len(set(self.image_keys)) != len(self.image_keys):
+            raise ValueError(f"ModelConfig.image_keys has duplicates: {self.image_keys}")
+        if self.time_conditioning not in ("adarms", "concat"):
+            raise ValueError(f"ModelConfig.time_conditioning={self.time_conditioning!r}: choose 'adarms' or 'concat'")
+        experts = {"head_expert": self.head_expert}
+        if self.ear_expert is not None:
+            experts["ear_expert"] = self.ear_expert
+        for name, expert in experts.items():
+            for attr in ("depth", "num_heads", "num_kv_heads", "head_dim"):
+                if getattr(expert, attr) != getattr(self.llm, attr):
+                    raise ValueError(
+                        f"ModelConfig.{name}.{attr}={getattr(expert, attr)} must equal llm.{attr}="
+                        f"{getattr(self.llm, attr)}: expert layer i attends to the cached keys/values of VLM layer i"
+                    )
+        if self.uses_agp and self.head_expert.width % self.agp_num_heads:
+            raise ValueError(
+                f"head_expert.width={self.head_expert.width} must be divisible by agp_num_heads={self.agp_num_heads}"
+            )
+        if self.loss_weight_head <= 0 or self.loss_weight_ref < 0:
+            raise ValueError("loss_weight_head must be > 0 and loss_weight_ref >= 0")
+
+    @property
+    def use_ear(self) -> bool:
+        return self.ear_expert is not None
+
+    @property
+    def use_iar(self) -> bool:
+        return self.iar is not None
+
+    @property
+    def uses_agp(self) -> bool:
+        """Action-Guided Prediction is the head's input path whenever there is any guidance to attend to."""
+        return self.use_ear or self.use_iar
+
+    @property
+    def discrete_state(self) -> bool:
+        """pi0.5 writes the discretized state into the prompt; pi0 feeds a continuous state token."""
+        return self.time_conditioning == "adarms"
+
+    @property
+    def prefix_len(self) -> int:
+        return len(self.image_keys) * self.vision.tokens_per_image + self.max_token_len
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict) -> ModelConfig:
+        """Inverse of `to_dict`; unknown or missing keys are errors that name the key."""
+        return _from_dict(cls, data, "ModelConfig")
+
+
+def _from_dict(cls: type, data: object, where: str):
+    if not isinstance(data, dict):
+        raise ValueError(f"{where}: expected a JSON object, got {type(data).__name__}")
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - set(fields))
+    if unknown:
+        raise ValueError(f"{where}: unknown keys {unknown}; known keys are {sorted(fields)}")
+    nested = {
+        "vision": VisionConfig,
+        "llm": GemmaConfig,
+        "head_expert": GemmaConfig,
+        "ear_expert": GemmaConfig,
+        "head": TrajectoryConfig,
+        "reference": TrajectoryConfig,
+        "iar": IARConfig,
+    }
+    kwargs = {}
+    for key, value in data.items():
+        sub = nested.get(key) if cls is ModelConfig else None
+        if sub is not None and value is not None:
+            value = _from_dict(sub, value, f"{where}.{key}")
+        elif isinstance(value, list):
+            value = tuple(value)
+        kwargs[key] = value
+    try:
+        return cls(**kwargs)
+    except TypeError as exc:  # a missing required field
+        raise ValueError(f"{where}: {exc}") from None
+
+
+# --------------------------------------------------------------------------------------------------- presets
+def _base(size: SizeName) -> ModelConfig:
+    if size == "paper":
+        return ModelConfig()
+    if size == "tiny":
+        return ModelConfig(
+            vision=TINY_VISION,
+            llm=TINY_LLM,
+            head_expert=TINY_EXPERT,
+            ear_expert=TINY_EXPERT,
+            iar=_iar(size),
+            image_keys=("base_0_rgb", "wrist_0_rgb"),
+            action_dim=8,
+            state_dim=8,
+            max_token_len=32,
+            agp_num_heads=4,
+        )
+    raise ValueError(f"unknown size {size!r}: choose 'paper' or 'tiny'")
+
+
+def _iar(size: SizeName, variant: IARVariant = "downsample") -> IARConfig:
+    return IARConfig(variant=variant, dim=128 if size == "paper" else 16)
+
+
+def _expert_2x(size: SizeName) -> GemmaConfig:
+    return GEMMA_600M if size == "paper" else TINY_EXPERT_2X
+
+
+def _replace(cfg: ModelConfig, **changes) -> ModelConfig:
+    return dataclasses.replace(cfg, **changes)
+
+
+def _pi05(s: SizeName) -> ModelConfig:
+    return _replace(_base(s), ear_expert=None, iar=None)
+
+
+def _pi0(s: SizeName) -> ModelConfig:
+    return _replace(_pi05(s), time_conditioning="concat", max_token_len=48 if s == "paper" else 24)
+
+
+def _acot_ear(s: SizeName) -> ModelConfig:
+    return _replace(_base(s), iar=None)
+
+
+def _acot_iar(s: SizeName, variant: IARVariant = "downsample") -> ModelConfig:
+    return _replace(_base(s), ear_expert=None, iar=_iar(s, variant))
+
+
+def _pi05_head600m(s: SizeName, steps: int = 10) -> ModelConfig:
+    return _replace(_pi05(s), head_expert=_expert_2x(s), head=TrajectoryConfig(horizon=10, shift=1, num_steps=steps))
+
+
+def _acot_ear_5steps(s: SizeName) -> ModelConfig:
+    return _replace(
+        _acot_ear(s),
+        head=TrajectoryConfig(horizon=10, shift=1, num_steps=5),
+        reference=TrajectoryConfig(horizon=15, shift=2, num_steps=5),
+    )
+
+
+PRESETS: dict[str, tuple[str, Callable[[SizeName], ModelConfig]]] = {
+    "pi05": ("pi0.5 baseline: VLM + 300M action expert, adaRMS time conditioning", _pi05),
+    "pi0": ("pi0: continuous state token, action+time MLP, 48-token prompt", _pi0),
+    "acot_ear": ("pi0.5 + Explicit Action Reasoner (module ablation #1)", _acot_ear),
+    "acot_iar": ("pi0.5 + Implicit Action Reasoner (module ablation #2)", _acot_iar),
+    "acot": ("ACoT-VLA: EAR + IAR + AGP (module ablation #3, the paper's model)", _base),
+    "acot_iar_query": ("IAR variant 'query': learnable queries on the original K/V", lambda s: _acot_iar(s, "query")),
+    "acot_iar_attention_pooling": (
+        "IAR variant 'attention pooling': the query is the mean of the keys",
+        lambda s: _acot_iar(s, "attention_pooling"),
+    ),
+    "pi05_head600m": ("matched-parameter baseline #1 (appendix): a 600M head, 10 steps", _pi05_head600m),
+    "pi05_head600m_20steps": (
+        "matched-parameter and -denoising baseline #2 (appendix): a 600M head, 20 steps",
+        lambda s: _pi05_head600m(s, steps=20),
+    ),
+    "acot_ear_5steps": ("EAR with 5+5 denoising steps (appendix #3, the budget of #1)", _acot_ear_5steps),
+}
+
+
+def make_config(name: str, size: SizeName = "tiny") -> ModelConfig:
+    """The named preset at the given size."""
+    if name not in PRESETS:
+        raise ValueError(f"unknown model preset {name!r}; known presets: {', '.join(PRESETS)}")
+    if size not in ("paper", "tiny"):
+        raise ValueError(f"unknown size {size!r}: choose 'paper' or 'tiny'")
+    return PRESETS[name][1](size)

@@ -1,0 +1,3 @@
+from acot.models.acot import ACoTPolicy
+
+__all__ = ["ACoTPolicy"]

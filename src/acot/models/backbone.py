@@ -1,0 +1,133 @@
+"""The VLM prefix: camera images + prompt -> per-layer key/value cache (PaliGemma through transformers).
+
+Images come first (each camera's SigLIP patch tokens through the PaliGemma projector), then the prompt tokens;
+attention within the prefix is bidirectional over the valid tokens. One pass gives, for every Gemma layer i,
+the keys (after RoPE) and values that the action experts and the IAR read. The last layer's attention output
+and MLP are never needed (nothing reads the prefix hidden states after the final K/V), so they are skipped.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+from transformers import GemmaConfig as HFGemmaConfig
+from transformers import PaliGemmaConfig, PaliGemmaModel, SiglipVisionConfig
+
+from acot.config import ModelConfig
+from acot.models.layers import attention, merge_heads, rope, split_heads
+from acot.types import Observation
+
+
+@dataclass(frozen=True)
+class PrefixCache:
+    """keys / values: n tensors "b k p e" (keys after RoPE); mask "b p" bool (valid prefix tokens);
+    next_position "b" long: the RoPE position of the first suffix token (number of valid prefix tokens)."""
+
+    keys: tuple[torch.Tensor, ...]
+    values: tuple[torch.Tensor, ...]
+    mask: torch.Tensor
+    next_position: torch.Tensor
+
+    @property
+    def num_layers(self) -> int:
+        return len(self.keys)
+
+
+def paligemma_hf_config(cfg: ModelConfig) -> PaliGemmaConfig:
+    """The transformers PaliGemma config for our sizes (so HF-format PaliGemma checkpoints map 1:1)."""
+    v, g = cfg.vision, cfg.llm
+    vision = SiglipVisionConfig(
+        hidden_size=v.width,
+        intermediate_size=v.mlp_dim,
+        num_hidden_layers=v.depth,
+        num_attention_heads=v.num_heads,
+        patch_size=v.patch_size,
+        image_size=v.image_size,
+        vision_use_head=False,
+        projection_dim=g.width,
+    )
+    text = HFGemmaConfig(
+        hidden_size=g.width,
+        intermediate_size=g.mlp_dim,
+        num_hidden_layers=g.depth,
+        num_attention_heads=g.num_heads,
+        num_key_value_heads=g.num_kv_heads,
+        head_dim=g.head_dim,
+        vocab_size=g.vocab_size,
+    )
+    return PaliGemmaConfig(
+        vision_config=vision.to_dict(),
+        text_config=text.to_dict(),
+        projection_dim=g.width,
+        hidden_size=g.width,
+    )
+
+
+class VLMBackbone(nn.Module):
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        self.cfg = cfg
+        self.paligemma = PaliGemmaModel(paligemma_hf_config(cfg))
+        self.paligemma.language_model.norm.requires_grad_(False)  # unused: no one reads prefix outputs
+        if cfg.freeze_llm:
+            self.paligemma.language_model.requires_grad_(False)
+
+    @property
+    def language_model(self):
+        return self.paligemma.language_model
+
+    def embed_images(self, images: torch.Tensor) -> torch.Tensor:
+        """ "b c h w" in [-1, 1] -> "b p d" image tokens in the LLM's width."""
+        feats = self.paligemma.vision_tower(pixel_values=images).last_hidden_state
+        return self.paligemma.multi_modal_projector(feats)
+
+    def embed(self, obs: Observation) -> tuple[torch.Tensor, torch.Tensor]:
+        """Prefix embeddings "b p d" and validity "b p"."""
+        cfg = self.cfg
+        missing = [k for k in cfg.image_keys if k not in obs.images]
+        if missing:
+            raise KeyError(f"observation is missing camera(s) {missing}; the model expects {list(cfg.image_keys)}")
+        b = obs.batch_size
+        size = cfg.vision.image_size
+        for key in cfg.image_keys:
+            shape = tuple(obs.images[key].shape)
+            if shape != (b, 3, size, size):
+                raise ValueError(f"image {key!r} has shape {shape}, expected {(b, 3, size, size)}")
+        if obs.tokens.ndim != 2 or obs.tokens.shape != obs.token_mask.shape:
+            raise ValueError(
+                f"tokens {tuple(obs.tokens.shape)} and token_mask {tuple(obs.token_mask.shape)} must both be 'b l'"
+            )
+        pixels = torch.cat([obs.images[k] for k in cfg.image_keys], dim=0)
+        dtype = self.paligemma.multi_modal_projector.linear.weight.dtype
+        img = self.embed_images(pixels.to(dtype))  # "(n b) p d"
+        img = img.view(len(cfg.image_keys), b, *img.shape[1:]).transpose(0, 1).flatten(1, 2)  # "b (n p) d"
+        per_image = cfg.vision.tokens_per_image
+        img_mask = torch.stack([obs.image_masks[k].bool() for k in cfg.image_keys], dim=1)  # "b n"
+        img_mask = img_mask.repeat_interleave(per_image, dim=1)
+        # Gemma scales token embeddings by sqrt(width); PaliGemma's image tokens are not (HF divides them first).
+        txt = self.language_model.embed_tokens(obs.tokens) * math.sqrt(cfg.llm.width)
+        return torch.cat([img, txt.to(img.dtype)], dim=1), torch.cat([img_mask, obs.token_mask.bool()], dim=1)
+
+    def forward(self, obs: Observation) -> PrefixCache:
+        h, mask = self.embed(obs)
+        positions = (mask.long().cumsum(dim=1) - 1).clamp_min(0)
+        attn_mask = mask[:, None, None, :]  # bidirectional over valid keys
+        keys, values = [], []
+        layers = self.language_model.layers
+        g = self.cfg.llm
+        for i, layer in enumerate(layers):
+            x = layer.input_layernorm(h)
+            sa = layer.self_attn
+            k = rope(split_heads(sa.k_proj(x), g.num_kv_heads), positions)
+            v = split_heads(sa.v_proj(x), g.num_kv_heads)
+            keys.append(k)
+            values.append(v)
+            if i == len(layers) - 1:
+                break  # the final layer's outputs feed nothing
+            q = rope(split_heads(sa.q_proj(x), g.num_heads), positions)
+            h = h + sa.o_proj(merge_heads(attention(q, k, v, attn_mask)))
+            h = h + layer.mlp(layer.post_attention_layernorm(h))
+        return PrefixCache(tuple(keys), tuple(values), mask, mask.long().sum(dim=1))

@@ -1,0 +1,44 @@
+"""Explicit Action Reasoner (paper Sec. 3.2): a coarse reference trajectory by flow matching, and its embedding.
+
+The EAR is its own action expert (`FlowDenoiser`) over the reference chunk (H_ref steps, shift s_ref), reading
+the same prefix cache as the head. Its reference - the ground truth under teacher forcing in training, its own
+sample at inference - is embedded by an MLP projector into Z_ex ("b r d_head"), the explicit guidance of AGP.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from acot.config import ModelConfig
+from acot.models.backbone import PrefixCache
+from acot.models.expert import FlowDenoiser
+
+
+class ExplicitActionReasoner(nn.Module):
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        if cfg.ear_expert is None:
+            raise ValueError("ExplicitActionReasoner needs cfg.ear_expert")
+        self.denoiser = FlowDenoiser(cfg, cfg.ear_expert)
+        w = cfg.head_expert.width
+        self.ref_proj_in = nn.Linear(cfg.action_dim, w)
+        self.ref_proj_out = nn.Linear(w, w)
+
+    def velocity(
+        self,
+        x_t: torch.Tensor,
+        t: torch.Tensor,
+        cache: PrefixCache,
+        *,
+        valid: torch.Tensor | None = None,
+        state: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """Noisy reference "b r a", time "b" -> velocity "b r a"."""
+        return self.denoiser(x_t, t, cache, valid=valid, state=state)
+
+    def embed(self, reference: torch.Tensor) -> torch.Tensor:
+        """Reference trajectory "b r a" -> Z_ex "b r d_head"."""
+        dtype = self.ref_proj_in.weight.dtype
+        return self.ref_proj_out(F.silu(self.ref_proj_in(reference.to(dtype))))

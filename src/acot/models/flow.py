@@ -1,0 +1,56 @@
+"""Flow matching as in pi0 / pi0.5: pure functions, t=1 is noise (see acot.types)."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+
+def sample_time(batch_size: int, *, generator: torch.Generator | None = None, device=None) -> torch.Tensor:
+    """t ~ Beta(1.5, 1) * 0.999 + 0.001, shape "b".
+
+    Beta(alpha, 1) has CDF x**alpha, so U**(1/alpha) samples it exactly and honours `generator`.
+    """
+    u = torch.rand(batch_size, generator=generator, device=device)
+    return u.pow(1.0 / 1.5) * 0.999 + 0.001
+
+
+def interpolate(actions: torch.Tensor, noise: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+    """x_t = t * noise + (1 - t) * actions; actions/noise "b t a", t "b"."""
+    t = t.to(actions.dtype)[:, None, None]
+    return t * noise + (1 - t) * actions
+
+
+def velocity_target(actions: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
+    """u = d x_t / d t = noise - actions."""
+    return noise - actions
+
+
+def euler_times(num_steps: int) -> list[tuple[float, float]]:
+    """(t, dt) for each Euler step from t=1 down to t=0."""
+    dt = 1.0 / num_steps
+    return [(1.0 - i * dt, dt) for i in range(num_steps)]
+
+
+def masked_mse(pred: torch.Tensor, target: torch.Tensor, valid: torch.Tensor, dim_mask: torch.Tensor | None = None):
+    """Mean squared error over valid steps (and valid dims); "b t a", valid "b t", dim_mask "a" or "b a".
+
+    Padded steps are excluded from numerator and denominator alike, so padding never dilutes or changes the loss.
+    """
+    weight = valid.to(pred.dtype)[:, :, None].expand_as(pred)
+    if dim_mask is not None:
+        dims = dim_mask.to(pred.dtype)
+        weight = weight * (dims[None, None, :] if dims.ndim == 1 else dims[:, None, :])
+    err = (pred.float() - target.float()).square() * weight
+    return err.sum() / weight.sum().clamp_min(1.0)
+
+
+def sincos_time_embedding(t: torch.Tensor, dim: int, min_period: float = 4e-3, max_period: float = 4.0):
+    """pi0's sine-cosine embedding of a scalar time in [0, 1]: "b" -> "b d"."""
+    if dim % 2:
+        raise ValueError(f"time embedding dim must be even, got {dim}")
+    fraction = torch.linspace(0.0, 1.0, dim // 2, device=t.device, dtype=torch.float64)
+    period = min_period * (max_period / min_period) ** fraction
+    angle = t.to(torch.float64)[:, None] * (2 * math.pi / period)[None, :]
+    return torch.cat([angle.sin(), angle.cos()], dim=-1).float()

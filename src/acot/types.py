@@ -1,0 +1,73 @@
+"""The tensors that cross module boundaries, and the axis vocabulary used in every shape annotation.
+
+Axis names:
+    b  batch                      l  prompt tokens            p  prefix tokens (images then prompt)
+    c  image channels (3)         h, w  image height / width  n  VLM layers
+    t  action steps of a chunk    a  model action dim (actions are zero-padded up to it)
+    k  key/value heads            e  head dim                 d  model width of a module
+    s  suffix tokens (the tokens an action expert processes)
+
+Flow-matching convention (pi0 / pi0.5): time t=1 is pure noise and t=0 is data,
+x_t = t * noise + (1 - t) * actions, and the network predicts the velocity u = noise - actions, so one Euler
+step from t to t - dt is x <- x - dt * u.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import torch
+
+
+@dataclass(frozen=True)
+class Observation:
+    """What the policy sees at one time step, already transformed (the data pipeline owns the transforms).
+
+    images:       camera name -> "b c h w" float in [-1, 1], at the model's image size
+    image_masks:  camera name -> "b" bool, False where the camera is absent for that sample
+    tokens:       "b l" long prompt token ids (pi0.5: the discretized state is part of the prompt)
+    token_mask:   "b l" bool, True for real tokens
+    state:        "b a" float proprioceptive state, zero-padded to the model dim (pi0-style models only)
+    """
+
+    images: dict[str, torch.Tensor]
+    image_masks: dict[str, torch.Tensor]
+    tokens: torch.Tensor
+    token_mask: torch.Tensor
+    state: torch.Tensor | None = None
+
+    @property
+    def batch_size(self) -> int:
+        return self.tokens.shape[0]
+
+    def to(self, device: torch.device | str) -> Observation:
+        return replace(
+            self,
+            images={k: v.to(device) for k, v in self.images.items()},
+            image_masks={k: v.to(device) for k, v in self.image_masks.items()},
+            tokens=self.tokens.to(device),
+            token_mask=self.token_mask.to(device),
+            state=None if self.state is None else self.state.to(device),
+        )
+
+
+@dataclass(frozen=True)
+class ActionTargets:
+    """The two chunks ACoT is trained on, cut from one window of future actions (data/ does the cutting).
+
+    actions:         "b t a" head chunk (H steps, every `head.shift` frames), zero-padded to the model dim
+    actions_valid:   "b t" bool, False for steps past the episode end (they never enter a loss or an attention)
+    reference:       "b t a" EAR chunk (H_ref steps, every `reference.shift` frames); None for models without EAR
+    reference_valid: "b t" bool
+    dim_mask:        "a" or "b a" bool, True for the real action dims; None = all dims count
+    """
+
+    actions: torch.Tensor
+    actions_valid: torch.Tensor
+    reference: torch.Tensor | None = None
+    reference_valid: torch.Tensor | None = None
+    dim_mask: torch.Tensor | None = None
+
+    def to(self, device: torch.device | str) -> ActionTargets:
+        move = lambda x: None if x is None else x.to(device)  # noqa: E731
+        return ActionTargets(*(move(getattr(self, f)) for f in self.__dataclass_fields__))

@@ -1,0 +1,12 @@
+import os
+
+import pytest
+import torch
+
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+torch.set_num_threads(1)  # two shared cores: one thread per process is faster and steadier
+
+
+@pytest.fixture(autouse=True)
+def _seed():
+    torch.manual_seed(0)

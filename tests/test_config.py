@@ -1,0 +1,49 @@
+import dataclasses
+import json
+
+import pytest
+
+from acot.config import PRESETS, GemmaConfig, IARConfig, ModelConfig, TrajectoryConfig, make_config
+from acot.sizes import PAPER_PARAMS_B, parameter_counts
+
+
+@pytest.mark.parametrize("preset", list(PRESETS))
+@pytest.mark.parametrize("size", ["tiny", "paper"])
+def test_presets_round_trip_through_json(preset, size):
+    cfg = make_config(preset, size)
+    again = ModelConfig.from_dict(json.loads(json.dumps(cfg.to_dict())))
+    assert again == cfg
+
+
+def test_module_switches_of_the_main_presets():
+    flags = {n: (make_config(n).use_ear, make_config(n).use_iar) for n in ("pi05", "acot_ear", "acot_iar", "acot")}
+    assert flags == {"pi05": (False, False), "acot_ear": (True, False), "acot_iar": (False, True), "acot": (True, True)}
+    paper = make_config("acot", "paper")
+    assert (paper.reference.horizon, paper.reference.shift, paper.head.horizon, paper.head.shift) == (15, 2, 10, 1)
+    assert paper.iar.variant == "downsample" and paper.iar.dim == 128 and paper.iar.num_queries == 1
+    assert (paper.loss_weight_ref, paper.loss_weight_head) == (0.5, 0.5)
+    assert make_config("pi0", "paper").time_conditioning == "concat"
+    assert make_config("pi05_head600m_20steps", "paper").head.num_steps == 20
+
+
+def test_invalid_configs_say_what_to_change():
+    with pytest.raises(ValueError, match="head_expert.depth"):
+        dataclasses.replace(
+            make_config("acot", "tiny"), head_expert=GemmaConfig(width=96, depth=3, mlp_dim=8, num_heads=4, head_dim=48)
+        )
+    with pytest.raises(ValueError, match="variant"):
+        IARConfig(variant="pooling")
+    with pytest.raises(ValueError, match="horizon"):
+        TrajectoryConfig(horizon=0, shift=1)
+    with pytest.raises(ValueError, match="unknown model preset"):
+        make_config("pi5")
+    with pytest.raises(ValueError, match="unknown keys"):
+        ModelConfig.from_dict({**make_config("acot").to_dict(), "ear": True})
+    with pytest.raises(ValueError, match="ModelConfig.iar"):
+        ModelConfig.from_dict({**make_config("acot").to_dict(), "iar": {"variant": "query", "bogus": 1}})
+
+
+@pytest.mark.parametrize("preset", list(PAPER_PARAMS_B))
+def test_paper_size_parameter_counts_match_the_paper(preset):
+    total = parameter_counts(preset, "paper")["total"] / 1e9
+    assert abs(total - PAPER_PARAMS_B[preset]) <= 0.02, f"{preset}: {total:.3f}B vs paper {PAPER_PARAMS_B[preset]}B"
