@@ -11,11 +11,15 @@ import tyro
 from acot.config import PRESETS
 
 
-def params(size: Literal["paper", "tiny"] = "paper", presets: tuple[str, ...] = ()) -> None:
-    """Parameter counts of the presets (built on the meta device: no memory is allocated)."""
+def params(size: Literal["paper", "tiny"] = "paper", presets: tuple[str, ...] = (), flops: bool = False) -> None:
+    """Parameter counts of the presets (built on the meta device: no memory is allocated).
+
+    --flops adds the FLOPs of one sample_actions call, counted on the meta device, and their ratio to the first
+    preset.
+    """
     from acot.sizes import params_table
 
-    print(params_table(list(presets) or list(PRESETS), size))
+    print(params_table(list(presets) or list(PRESETS), size, flops))
 
 
 def presets() -> None:

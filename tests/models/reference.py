@@ -11,7 +11,7 @@ import torch
 from acot.models.backbone import PrefixCache
 from acot.models.expert import _norm
 from acot.models.flow import euler_times
-from acot.models.layers import attention, gated_residual, merge_heads, rope, split_heads
+from acot.models.layers import attention, gated_residual, merge_heads, rope, rope_tables, split_heads
 
 
 def joint_forward(policy, obs, denoiser, x_t, t, *, valid=None, state=None, guide=None):
@@ -20,8 +20,8 @@ def joint_forward(policy, obs, denoiser, x_t, t, *, valid=None, state=None, guid
     h_pre, pre_mask = policy.backbone.embed(obs)
     h_suf, suf_mask, cond = denoiser.embed_suffix(x_t, t, valid=valid, state=state, guide=guide)
     b, p, s = h_pre.shape[0], h_pre.shape[1], h_suf.shape[1]
-    pos_pre = (pre_mask.long().cumsum(1) - 1).clamp_min(0)
-    pos_suf = pre_mask.long().sum(1, keepdim=True) + torch.arange(s)[None]
+    pos_pre = rope_tables((pre_mask.long().cumsum(1) - 1).clamp_min(0), g.head_dim)
+    pos_suf = rope_tables(pre_mask.long().sum(1, keepdim=True) + torch.arange(s)[None], g.head_dim)
     top = torch.cat([pre_mask[:, None, :].expand(b, p, p), torch.zeros(b, p, s, dtype=torch.bool)], dim=2)
     bottom = torch.cat([pre_mask[:, None, :].expand(b, s, p), suf_mask], dim=2)
     mask = torch.cat([top, bottom], dim=1)[:, None]

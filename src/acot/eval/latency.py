@@ -14,6 +14,7 @@ import torch
 
 from acot.config import SizeName, make_config
 from acot.data.synthetic import random_observation
+from acot.eval.flops import inference_flops
 from acot.models import ACoTPolicy
 
 MODULE_ABLATION = ("pi05", "acot_ear", "acot_iar", "acot")
@@ -27,6 +28,8 @@ class LatencyRow:
     median_ms: float
     p90_ms: float
     ratio: float
+    gflops: float  # per sample_actions call, counted on the meta device
+    flops_ratio: float
 
 
 def _sync(device: torch.device) -> None:
@@ -62,7 +65,8 @@ def measure_latency(
                     times.append((time.perf_counter() - start) * 1e3)
         times.sort()
         median = statistics.median(times)
-        base = rows[0].median_ms if rows else median
+        gflops = inference_flops(cfg) / 1e9
+        base, base_flops = (rows[0].median_ms, rows[0].gflops) if rows else (median, gflops)
         rows.append(
             LatencyRow(
                 preset,
@@ -70,6 +74,8 @@ def measure_latency(
                 median,
                 times[int(0.9 * (len(times) - 1))],
                 median / base,
+                gflops,
+                gflops / base_flops,
             )
         )
         del policy
@@ -77,10 +83,13 @@ def measure_latency(
 
 
 def latency_table(rows: list[LatencyRow]) -> str:
-    lines = ["| model | preset | params | median latency | p90 | ratio to baseline |", "|---|---|---|---|---|---|"]
+    lines = [
+        "| model | preset | params | median latency | p90 | latency ratio | GFLOPs | FLOPs ratio |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
     for r in rows:
         lines.append(
             f"| {LABELS.get(r.preset, r.preset)} | {r.preset} | {r.params / 1e6:.2f}M | {r.median_ms:.1f} ms | "
-            f"{r.p90_ms:.1f} ms | {r.ratio:.2f} |"
+            f"{r.p90_ms:.1f} ms | {r.ratio:.2f} | {r.gflops:.2f} | {r.flops_ratio:.3f} |"
         )
     return "\n".join(lines)

@@ -19,7 +19,7 @@ import torch
 from torch import nn
 
 from acot.config import ModelConfig
-from acot.models.layers import RMSNorm, attention, merge_heads, rope, split_heads
+from acot.models.layers import RMSNorm, attention, merge_heads, rope, rope_tables, split_heads
 
 
 class AttentionBlock(nn.Module):
@@ -50,8 +50,8 @@ class AttentionBlock(nn.Module):
         k = split_heads(self.k_proj(hz), self.num_heads)
         v = split_heads(self.v_proj(hz), self.num_heads)
         if x_pos is not None and z_pos is not None:
-            q = rope(q, x_pos[None].expand(x.shape[0], -1))
-            k = rope(k, z_pos[None].expand(x.shape[0], -1))
+            q = rope(q, rope_tables(x_pos[None], q.shape[-1]))
+            k = rope(k, rope_tables(z_pos[None], k.shape[-1]))
         mask = (
             torch.ones(1, 1, 1, k.shape[2], dtype=torch.bool, device=x.device)
             if z_valid is None

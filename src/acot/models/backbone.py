@@ -17,7 +17,7 @@ from transformers import GemmaConfig as HFGemmaConfig
 from transformers import PaliGemmaConfig, PaliGemmaModel, SiglipVisionConfig
 
 from acot.config import ModelConfig
-from acot.models.layers import attention, merge_heads, rope, split_heads
+from acot.models.layers import attention, merge_heads, rope, rope_tables, split_heads
 from acot.types import Observation
 
 
@@ -113,7 +113,7 @@ class VLMBackbone(nn.Module):
 
     def forward(self, obs: Observation) -> PrefixCache:
         h, mask = self.embed(obs)
-        positions = (mask.long().cumsum(dim=1) - 1).clamp_min(0)
+        positions = rope_tables((mask.long().cumsum(dim=1) - 1).clamp_min(0), self.cfg.llm.head_dim)
         attn_mask = mask[:, None, None, :]  # bidirectional over valid keys
         keys, values = [], []
         layers = self.language_model.layers

@@ -18,7 +18,17 @@ from torch import nn
 from acot.config import GemmaConfig, ModelConfig
 from acot.models.backbone import PrefixCache
 from acot.models.flow import sincos_time_embedding
-from acot.models.layers import AdaRMSNorm, GeGLU, RMSNorm, attention, gated_residual, merge_heads, rope, split_heads
+from acot.models.layers import (
+    AdaRMSNorm,
+    GeGLU,
+    RMSNorm,
+    attention,
+    gated_residual,
+    merge_heads,
+    rope,
+    rope_tables,
+    split_heads,
+)
 
 Guide = Callable[[torch.Tensor], torch.Tensor]  # action tokens "b t d" -> guided tokens "b t d" (AGP)
 
@@ -68,6 +78,7 @@ class ActionExpert(nn.Module):
         prefix = cache.mask[:, None, :].expand(b, s, cache.mask.shape[1])
         mask = torch.cat([prefix, suffix_mask], dim=-1)[:, None]  # "b 1 s (p+s)"
         g = self.g
+        positions = rope_tables(positions, g.head_dim)
         for i, layer in enumerate(self.layers):
             h, gate = _norm(layer.input_layernorm, x, cond)
             sa = layer.self_attn

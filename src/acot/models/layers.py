@@ -51,12 +51,18 @@ def gated_residual(x: torch.Tensor, y: torch.Tensor, gate: torch.Tensor | None) 
     return x + y if gate is None else x + y * gate
 
 
-def rope(x: torch.Tensor, positions: torch.Tensor, theta: float = ROPE_THETA) -> torch.Tensor:
-    """Rotary embedding (Gemma / HF "rotate half" layout): x "b k s e", positions "b s"."""
+def rope_tables(positions: torch.Tensor, head_dim: int, theta: float = ROPE_THETA):
+    """(cos, sin), each "b 1 s e/2", for positions "b s": computed once and shared by all layers."""
+    half = head_dim // 2
+    inv_freq = 1.0 / theta ** (torch.arange(0, half, device=positions.device, dtype=torch.float32) / half)
+    angle = positions.float()[:, None, :, None] * inv_freq
+    return angle.cos(), angle.sin()
+
+
+def rope(x: torch.Tensor, tables: tuple[torch.Tensor, torch.Tensor]) -> torch.Tensor:
+    """Rotary embedding (Gemma / HF "rotate half" layout): x "b k s e", tables from `rope_tables`."""
+    cos, sin = tables
     half = x.shape[-1] // 2
-    inv_freq = 1.0 / theta ** (torch.arange(0, half, device=x.device, dtype=torch.float32) / half)
-    angle = positions.float()[:, None, :, None] * inv_freq  # "b 1 s e/2"
-    cos, sin = angle.cos(), angle.sin()
     x1, x2 = x.float()[..., :half], x.float()[..., half:]
     return torch.cat([x1 * cos - x2 * sin, x2 * cos + x1 * sin], dim=-1).type_as(x)
 
