@@ -51,12 +51,51 @@ def bench_latency(
     print(latency_table(rows))
 
 
-COMMANDS: dict[str, Callable[..., None]] = {"params": params, "presets": presets, "demo": demo}
+def stats(
+    root: str,
+    model: str = "acot",
+    size: Literal["paper", "tiny"] = "tiny",
+    state_key: str = "observation.state",
+    action_key: str = "action",
+    delta_mask: tuple[bool, ...] = (),
+    norm_mode: Literal["mean_std", "quantile"] = "quantile",
+    output: str = "",
+) -> None:
+    """Normalization statistics of a LeRobot dataset (state, and actions after the delta transform) as JSON.
+
+    Written to OUTPUT, by default <root>/meta/acot_norm_stats.json; `acot train` reads them from there.
+    """
+    from pathlib import Path
+
+    from acot.config import make_config
+    from acot.data.dataset import DataConfig, compute_stats, default_stats_path
+
+    data = DataConfig(root=root, state_key=state_key, action_key=action_key, delta_mask=delta_mask, norm_mode=norm_mode)
+    normalizer = compute_stats(data, make_config(model, size))
+    path = Path(output) if output else default_stats_path(root)
+    normalizer.save(path)
+    print(f"wrote {path} ({', '.join(normalizer.stats)})")
+
+
+def train(args: list[str]) -> None:
+    """acot train PRESET [--overrides]: presets mirror the paper's appendix (libero, libero_plus, vlabench,
+    agibot_g1, agilex) plus `tiny` for the CPU benchmark; every TrainConfig field is an override."""
+    from acot.training.train import TRAIN_PRESETS
+    from acot.training.train import train as run_train
+
+    configs = {name: (f"train preset {name!r}", cfg) for name, cfg in TRAIN_PRESETS.items()}
+    cfg = tyro.extras.overridable_config_cli(configs, args=args, prog="acot train")
+    result = run_train(cfg)
+    print(f"final loss {result['losses'][-1]:.4f}; checkpoint {result['checkpoint']}")
+
+
+COMMANDS: dict[str, Callable[..., None]] = {"params": params, "presets": presets, "demo": demo, "stats": stats}
+RAW: dict[str, Callable[[list[str]], None]] = {"train": train}
 BENCH: dict[str, Callable[..., None]] = {"latency": bench_latency}
 
 
 def _usage() -> str:
-    verbs = ", ".join([*COMMANDS, *(f"bench {b}" for b in BENCH)])
+    verbs = ", ".join([*COMMANDS, *RAW, *(f"bench {b}" for b in BENCH)])
     return f"usage: acot COMMAND [--help]; commands: {verbs}"
 
 
@@ -66,6 +105,9 @@ def main(argv: list[str] | None = None) -> None:
         print(_usage())
         return
     verb, rest = argv[0], argv[1:]
+    if verb in RAW:
+        RAW[verb](rest)
+        return
     if verb == "bench":
         if not rest or rest[0] not in BENCH:
             raise SystemExit(f"acot bench: choose one of {', '.join(BENCH)}")

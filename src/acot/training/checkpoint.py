@@ -1,0 +1,153 @@
+"""Checkpoints: one folder per step, written atomically, no pickle.
+
+    step_000100/
+      model.safetensors      weights                ema.safetensors     EMA weights (used for eval and export)
+      optimizer.safetensors  AdamW moments          train_state.json    step, scheduler, optimizer groups, RNG
+      config.json            model + train config   norm_stats.json     the normalization the model was trained with
+
+A checkpoint is written into a hidden temporary folder and renamed into place, so a crash mid-write leaves no
+folder that looks like a checkpoint; `latest_checkpoint` only ever sees complete ones.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import shutil
+import tempfile
+from pathlib import Path
+
+import torch
+from safetensors.torch import load_file, save_file
+
+STEP_DIR = re.compile(r"^step_(\d{6,})$")
+REQUIRED = ("model.safetensors", "ema.safetensors", "train_state.json", "config.json", "norm_stats.json")
+
+
+class CheckpointError(ValueError):
+    pass
+
+
+def _state_tensors(module_state: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    return {k: v.detach().contiguous().cpu() for k, v in module_state.items()}
+
+
+def _optimizer_to_files(opt: torch.optim.Optimizer) -> tuple[dict[str, torch.Tensor], dict]:
+    sd = opt.state_dict()
+    tensors, scalars = {}, {}
+    for pid, state in sd["state"].items():
+        for key, value in state.items():
+            if torch.is_tensor(value):
+                tensors[f"{pid}.{key}"] = value.detach().contiguous().cpu()
+            else:
+                scalars[f"{pid}.{key}"] = value
+    return tensors, {"param_groups": sd["param_groups"], "scalars": scalars}
+
+
+def _optimizer_from_files(opt: torch.optim.Optimizer, tensors: dict[str, torch.Tensor], meta: dict) -> None:
+    state: dict[int, dict] = {}
+    for name, value in tensors.items():
+        pid, key = name.split(".", 1)
+        state.setdefault(int(pid), {})[key] = value
+    for name, value in meta["scalars"].items():
+        pid, key = name.split(".", 1)
+        state.setdefault(int(pid), {})[key] = value
+    opt.load_state_dict({"state": state, "param_groups": meta["param_groups"]})
+
+
+def save_checkpoint(
+    out_dir: str | Path,
+    step: int,
+    model: torch.nn.Module,
+    ema: dict[str, torch.Tensor],
+    optimizer: torch.optim.Optimizer,
+    scheduler: torch.optim.lr_scheduler.LRScheduler,
+    config: dict,
+    norm_stats: dict,
+    keep: int | None = None,
+) -> Path:
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    final = out_dir / f"step_{step:06d}"
+    tmp = Path(tempfile.mkdtemp(prefix=f".tmp_step_{step:06d}_", dir=out_dir))
+    try:
+        save_file(_state_tensors(model.state_dict()), tmp / "model.safetensors")
+        save_file(_state_tensors(ema), tmp / "ema.safetensors")
+        opt_tensors, opt_meta = _optimizer_to_files(optimizer)
+        rng = {"torch_cpu": torch.get_rng_state()}
+        if torch.cuda.is_available():
+            rng["torch_cuda"] = torch.cuda.get_rng_state()
+        save_file({**opt_tensors, **{f"rng.{k}": v for k, v in rng.items()}}, tmp / "optimizer.safetensors")
+        state = {"step": step, "scheduler": scheduler.state_dict(), "optimizer": opt_meta}
+        (tmp / "train_state.json").write_text(json.dumps(state))
+        (tmp / "config.json").write_text(json.dumps(config, indent=2))
+        (tmp / "norm_stats.json").write_text(json.dumps(norm_stats, indent=2))
+        for f in tmp.iterdir():  # make the files durable before the folder becomes visible
+            with open(f, "rb") as fh:
+                os.fsync(fh.fileno())
+        if final.exists():
+            shutil.rmtree(final)
+        os.rename(tmp, final)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    if keep:
+        for old in list_checkpoints(out_dir)[:-keep]:
+            shutil.rmtree(old)
+    return final
+
+
+def list_checkpoints(out_dir: str | Path) -> list[Path]:
+    out_dir = Path(out_dir)
+    if not out_dir.is_dir():
+        return []
+    found = [p for p in out_dir.iterdir() if p.is_dir() and STEP_DIR.match(p.name)]
+    return sorted(found, key=lambda p: int(STEP_DIR.match(p.name).group(1)))
+
+
+def latest_checkpoint(out_dir: str | Path) -> Path | None:
+    ckpts = list_checkpoints(out_dir)
+    return ckpts[-1] if ckpts else None
+
+
+def check_checkpoint(path: str | Path) -> Path:
+    path = Path(path)
+    if not path.is_dir():
+        raise CheckpointError(f"{path}: checkpoint folder not found")
+    missing = [f for f in REQUIRED if not (path / f).is_file()]
+    if missing:
+        raise CheckpointError(f"{path}: incomplete checkpoint, missing {missing}")
+    return path
+
+
+def load_weights(path: str | Path, model: torch.nn.Module, which: str = "ema") -> None:
+    """Load `ema` (default) or `model` weights; every tensor must be present with the right shape."""
+    path = check_checkpoint(path)
+    tensors = load_file(path / f"{which}.safetensors")
+    own = model.state_dict()
+    missing = sorted(set(own) - set(tensors))
+    unexpected = sorted(set(tensors) - set(own))
+    mismatched = [k for k in set(own) & set(tensors) if own[k].shape != tensors[k].shape]
+    if missing or unexpected or mismatched:
+        raise CheckpointError(
+            f"{path / (which + '.safetensors')}: does not fit the model: missing {missing[:5]}"
+            f"{'...' if len(missing) > 5 else ''}, unexpected {unexpected[:5]}, shape mismatch {mismatched[:5]}"
+        )
+    model.load_state_dict(tensors)
+
+
+def load_training_state(path: str | Path, model, optimizer, scheduler) -> tuple[int, dict[str, torch.Tensor]]:
+    """Restore model, optimizer, scheduler and RNG; -> (step, ema weights)."""
+    path = check_checkpoint(path)
+    load_weights(path, model, "model")
+    ema = load_file(path / "ema.safetensors")
+    state = json.loads((path / "train_state.json").read_text())
+    blob = load_file(path / "optimizer.safetensors")
+    rng = {k[4:]: v for k, v in blob.items() if k.startswith("rng.")}
+    _optimizer_from_files(optimizer, {k: v for k, v in blob.items() if not k.startswith("rng.")}, state["optimizer"])
+    scheduler.load_state_dict(state["scheduler"])
+    torch.set_rng_state(rng["torch_cpu"])
+    if "torch_cuda" in rng and torch.cuda.is_available():
+        torch.cuda.set_rng_state(rng["torch_cuda"])
+    return int(state["step"]), ema

@@ -1,0 +1,250 @@
+"""The training loop: AdamW + grad clipping, warm-up + cosine schedule, EMA, atomic checkpoints, exact resume.
+
+Determinism: the rows, augmentation seeds, flow-matching noise and times of step k are pure functions of
+(seed, k), so a run resumed from step k continues with exactly the batches and noise an uninterrupted run
+would have used, and its loss curve matches.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import json
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+from tqdm import tqdm
+
+from acot.config import ModelConfig, SizeName, make_config
+from acot.data.dataset import ACoTDataset, DataConfig, collate, default_stats_path
+from acot.data.transforms import Normalizer
+from acot.models import ACoTPolicy
+from acot.training.checkpoint import latest_checkpoint, load_training_state, save_checkpoint
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    model: str = "acot"  # a model preset (acot presets)
+    size: SizeName = "tiny"
+    head_horizon: int = 0  # 0 = the model preset's (10); the real-robot presets use 30 (absolute joints)
+    data: DataConfig = field(default_factory=DataConfig)
+    norm_stats: str = ""  # "" = <dataset>/meta/acot_norm_stats.json (written by `acot stats`)
+    out_dir: str = "runs/acot"
+    steps: int = 1000
+    batch_size: int = 32
+    peak_lr: float = 5e-5
+    warmup_steps: int = 100
+    decay_steps: int = 1000
+    final_lr: float = 5e-6
+    weight_decay: float = 1e-10
+    grad_clip: float = 1.0
+    ema_decay: float = 0.999
+    freeze_llm: bool = False
+    freeze_vision: bool = False
+    seed: int = 0
+    save_every: int = 500
+    keep_checkpoints: int = 3
+    log_every: int = 10
+    num_workers: int = 0
+    resume: bool = False
+    device: str = "auto"
+
+    def __post_init__(self) -> None:
+        for name in ("steps", "batch_size", "decay_steps", "save_every", "log_every"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"TrainConfig.{name} must be positive, got {getattr(self, name)}")
+        if not 0 <= self.ema_decay < 1:
+            raise ValueError(f"TrainConfig.ema_decay must be in [0, 1), got {self.ema_decay}")
+
+    def model_config(self) -> ModelConfig:
+        cfg = make_config(self.model, self.size)
+        if self.head_horizon:
+            cfg = dataclasses.replace(cfg, head=dataclasses.replace(cfg.head, horizon=self.head_horizon))
+        return dataclasses.replace(cfg, freeze_llm=self.freeze_llm or cfg.freeze_llm)
+
+
+def _paper(steps: int, use_state: bool, **kw) -> TrainConfig:
+    """The paper's recipe (Sec. 4.1): peak 5e-5, 10K warm-up, EMA 0.999, global batch 128, bf16 on GPUs."""
+    return TrainConfig(
+        size="paper",
+        steps=steps,
+        batch_size=128,
+        warmup_steps=10_000,
+        decay_steps=10_000,
+        final_lr=5e-5,
+        data=DataConfig(use_state=use_state),
+        num_workers=8,
+        **kw,
+    )
+
+
+# The paper's appendix Table "training details", plus the CPU preset of the project's default benchmark.
+TRAIN_PRESETS: dict[str, TrainConfig] = {
+    "libero": _paper(40_000, use_state=False),  # delta EEF, H=10, no state
+    "libero_plus": _paper(100_000, use_state=False),
+    "vlabench": _paper(60_000, use_state=True),  # absolute EEF with state
+    "agibot_g1": _paper(50_000, use_state=True, head_horizon=30),  # absolute joints, 22-DoF
+    "agilex": _paper(50_000, use_state=True, head_horizon=30),  # absolute joints, 14-DoF
+    "tiny": TrainConfig(size="tiny", steps=2000, batch_size=32, peak_lr=5e-4, warmup_steps=100, decay_steps=2000,
+                        final_lr=5e-5, save_every=500),
+}  # fmt: skip
+# LIBERO's actions in the LeRobot-format LIBERO dataset are already deltas, so its delta mask stays empty; set
+# `--data.delta-mask` for datasets that store absolute EEF poses.
+
+
+def lr_lambda(cfg: TrainConfig):
+    """Linear warm-up to peak, cosine decay to final_lr over decay_steps, then constant (openpi's schedule)."""
+
+    def fn(step: int) -> float:
+        if step < cfg.warmup_steps:
+            return (step + 1) / (cfg.warmup_steps + 1)
+        progress = min(1.0, (step - cfg.warmup_steps) / cfg.decay_steps)
+        lr = cfg.final_lr + 0.5 * (cfg.peak_lr - cfg.final_lr) * (1 + math.cos(math.pi * progress))
+        return lr / cfg.peak_lr
+
+    return fn
+
+
+def step_generator(seed: int, step: int) -> torch.Generator:
+    return torch.Generator().manual_seed(seed * 1_000_003 + step)
+
+
+class StepBatches(torch.utils.data.Sampler):
+    """Batch k = rows drawn from a generator seeded by (seed, k), with per-sample augmentation seeds."""
+
+    def __init__(self, n: int, batch: int, seed: int, start: int, stop: int):
+        self.n, self.batch, self.seed, self.start, self.stop = n, batch, seed, start, stop
+
+    def __iter__(self):
+        for k in range(self.start, self.stop):
+            g = step_generator(self.seed, k)
+            rows = torch.randint(0, self.n, (self.batch,), generator=g).tolist()
+            seeds = torch.randint(0, 2**31, (self.batch,), generator=g).tolist()
+            yield list(zip(rows, seeds, strict=True))
+
+    def __len__(self) -> int:
+        return self.stop - self.start
+
+
+def _device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(name)
+
+
+def build_policy(cfg: TrainConfig) -> ACoTPolicy:
+    torch.manual_seed(cfg.seed)
+    policy = ACoTPolicy(cfg.model_config())
+    if cfg.freeze_vision:
+        policy.backbone.paligemma.vision_tower.requires_grad_(False)
+    return policy
+
+
+def train(cfg: TrainConfig, progress: bool = True) -> dict:
+    """Train; returns {"losses": [per-step loss], "checkpoint": last checkpoint path}."""
+    device = _device(cfg.device)
+    stats_path = Path(cfg.norm_stats) if cfg.norm_stats else default_stats_path(cfg.data.root)
+    normalizer = Normalizer.load(stats_path)
+    policy = build_policy(cfg).to(device)
+    dataset = ACoTDataset(cfg.data, policy.cfg, normalizer, train=True)
+    params = [p for p in policy.parameters() if p.requires_grad]
+    decay = [p for p in params if p.ndim >= 2]
+    no_decay = [p for p in params if p.ndim < 2]
+    optimizer = torch.optim.AdamW(
+        [{"params": decay, "weight_decay": cfg.weight_decay}, {"params": no_decay, "weight_decay": 0.0}],
+        lr=cfg.peak_lr,
+        betas=(0.9, 0.95),
+        eps=1e-8,
+    )
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lr_lambda(cfg))
+    ema = {k: v.detach().clone() for k, v in policy.state_dict().items()}
+    start = 0
+    out_dir = Path(cfg.out_dir)
+    if cfg.resume:
+        ckpt = latest_checkpoint(out_dir)
+        if ckpt is None:
+            raise FileNotFoundError(f"--resume: no checkpoint in {out_dir}")
+        start, ema = load_training_state(ckpt, policy, optimizer, scheduler)
+        ema = {k: v.to(device) for k, v in ema.items()}
+    elif latest_checkpoint(out_dir) is not None:
+        raise FileExistsError(f"{out_dir} already holds checkpoints: pass --resume or choose a new --out-dir")
+    config_json = {"model": policy.cfg.to_dict(), "train": _jsonable(dataclasses.asdict(cfg))}
+    out_dir.mkdir(parents=True, exist_ok=True)
+    loader = torch.utils.data.DataLoader(
+        dataset,
+        batch_sampler=StepBatches(len(dataset), cfg.batch_size, cfg.seed, start, cfg.steps),
+        collate_fn=collate,
+        num_workers=cfg.num_workers,
+        persistent_workers=cfg.num_workers > 0,
+    )
+    metrics = (out_dir / "metrics.jsonl").open("a")
+    losses, last = [], None
+    autocast = torch.autocast("cuda", dtype=torch.bfloat16) if device.type == "cuda" else contextlib.nullcontext()
+    bar = tqdm(total=cfg.steps, initial=start, disable=not progress, desc="train", dynamic_ncols=True)
+    tick, seen = time.perf_counter(), 0
+    policy.train()
+    for step, (obs, targets) in enumerate(loader, start=start):
+        obs, targets = obs.to(device), targets.to(device)
+        with autocast:
+            out = policy.compute_loss(obs, targets, generator=_device_generator(cfg.seed, step, device))
+        optimizer.zero_grad(set_to_none=True)
+        out["loss"].backward()
+        grad_norm = torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
+        optimizer.step()
+        scheduler.step()
+        with torch.no_grad():
+            for k, v in policy.state_dict().items():
+                if v.dtype.is_floating_point:
+                    ema[k].lerp_(v, 1 - cfg.ema_decay)
+                else:
+                    ema[k].copy_(v)
+        loss = out["loss"].item()
+        losses.append(loss)
+        seen += cfg.batch_size
+        done = step + 1
+        if done % cfg.log_every == 0 or done == cfg.steps:
+            rate = seen / (time.perf_counter() - tick)
+            tick, seen = time.perf_counter(), 0
+            row = {
+                "step": done,
+                "loss": loss,
+                "loss_head": out["loss_head"].item(),
+                "loss_ref": out["loss_ref"].item(),
+                "lr": scheduler.get_last_lr()[0],
+                "grad_norm": float(grad_norm),
+                "samples_per_s": rate,
+            }
+            metrics.write(json.dumps(row) + "\n")
+            metrics.flush()
+            bar.set_postfix(loss=f"{loss:.4f}", lr=f"{row['lr']:.2e}", sps=f"{rate:.1f}")
+        bar.update(1)
+        if done % cfg.save_every == 0 or done == cfg.steps:
+            last = save_checkpoint(
+                out_dir,
+                done,
+                policy,
+                ema,
+                optimizer,
+                scheduler,
+                config_json,
+                normalizer.to_json(),
+                keep=cfg.keep_checkpoints,
+            )
+    bar.close()
+    metrics.close()
+    return {"losses": losses, "checkpoint": last}
+
+
+def _device_generator(seed: int, step: int, device: torch.device) -> torch.Generator:
+    return torch.Generator(device=device).manual_seed(seed * 7_919 + step)
+
+
+def _jsonable(x):
+    if isinstance(x, dict):
+        return {k: _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    return x

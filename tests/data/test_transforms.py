@@ -1,0 +1,72 @@
+import numpy as np
+import pytest
+
+from acot.data.transforms import (
+    ByteTokenizer,
+    FeatureStats,
+    Normalizer,
+    chunk_rows,
+    from_delta,
+    make_prompt,
+    resize_with_pad,
+    to_delta,
+    tokenize,
+)
+
+
+def test_chunks_at_episode_end_repeat_the_last_row_and_are_masked():
+    rows, valid = chunk_rows(row=95, episode_end=100, horizon=10, shift=1)
+    assert rows.tolist() == [95, 96, 97, 98, 99, 99, 99, 99, 99, 99]
+    assert valid.tolist() == [True] * 5 + [False] * 5
+    rows, valid = chunk_rows(row=90, episode_end=100, horizon=15, shift=2)
+    assert rows[:5].tolist() == [90, 92, 94, 96, 98] and valid.sum() == 5
+    rows, valid = chunk_rows(row=0, episode_end=100, horizon=15, shift=2)
+    assert valid.all() and rows[-1] == 28
+
+
+def test_delta_round_trip_keeps_grippers_absolute():
+    rng = np.random.default_rng(0)
+    actions, state = rng.normal(size=(10, 7)), rng.normal(size=8)
+    mask = np.array([True] * 6 + [False])
+    delta = to_delta(actions, state, mask)
+    np.testing.assert_allclose(delta[:, 6], actions[:, 6])
+    np.testing.assert_allclose(delta[:, :6], actions[:, :6] - state[:6])
+    np.testing.assert_allclose(from_delta(delta, state, mask), actions)
+
+
+@pytest.mark.parametrize("mode", ["mean_std", "quantile"])
+def test_normalization_round_trip_and_json(mode, tmp_path):
+    x = np.random.default_rng(0).normal(3, 2, size=(1000, 5))
+    norm = Normalizer({"action": FeatureStats.of(x)}, mode)
+    y = norm.normalize("action", x)
+    if mode == "mean_std":
+        np.testing.assert_allclose(y.mean(0), 0, atol=1e-6)
+    else:
+        assert (np.quantile(y, 0.01, axis=0) > -1.01).all() and (np.quantile(y, 0.99, axis=0) < 1.01).all()
+    np.testing.assert_allclose(norm.unnormalize("action", y), x, atol=1e-9)
+    norm.save(tmp_path / "s.json")
+    again = Normalizer.load(tmp_path / "s.json")
+    np.testing.assert_allclose(again.normalize("action", x), y)
+    with pytest.raises(KeyError, match="observation.state"):
+        again.normalize("observation.state", x)
+    with pytest.raises(FileNotFoundError, match="acot stats"):
+        Normalizer.load(tmp_path / "missing.json")
+
+
+def test_resize_with_pad_keeps_aspect():
+    img = np.full((40, 80, 3), 200, dtype=np.uint8)
+    out = resize_with_pad(img, 32)
+    assert out.shape == (32, 32, 3)
+    assert out[0].max() == 0 and out[-1].max() == 0  # letterboxed top and bottom
+    assert out[16, 16, 0] == 200
+
+
+def test_prompt_and_tokens():
+    prompt = make_prompt("Pick_up the cube", np.array([-1.0, 0.0, 0.999]))
+    assert prompt.startswith("Task: pick up the cube, State: 0 128 255;")
+    ids, mask = tokenize(ByteTokenizer(), prompt, 16, 512)
+    assert ids.shape == (16,) and mask.all() and ids[0] == 1
+    ids, mask = tokenize(ByteTokenizer(), "hi", 8, 512)
+    assert mask.sum() == 3 and (ids[3:] == 0).all()
+    with pytest.raises(ValueError, match="vocab size"):
+        tokenize(ByteTokenizer(), "hi", 8, 100)

@@ -1,0 +1,131 @@
+import dataclasses
+import json
+
+import pytest
+import torch
+
+from acot.cli import main
+from acot.config import ModelConfig, make_config
+from acot.data.dataset import DataConfig
+from acot.models import ACoTPolicy
+from acot.training import checkpoint as ckpt_mod
+from acot.training.checkpoint import CheckpointError, latest_checkpoint, list_checkpoints, load_weights
+from acot.training.train import TrainConfig, train
+from tests.data.helpers import write_dataset
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    root = write_dataset(tmp_path_factory.mktemp("data") / "ds", episodes=3, length=20)
+    main(["stats", "--root", str(root), "--delta-mask", "True", "True", "True", "False"])
+    return root
+
+
+def config(dataset, out, **kw) -> TrainConfig:
+    base = TrainConfig(
+        model="acot",
+        size="tiny",
+        data=DataConfig(root=str(dataset), delta_mask=(True, True, True, False)),
+        out_dir=str(out),
+        steps=20,
+        batch_size=4,
+        peak_lr=1e-3,
+        warmup_steps=2,
+        decay_steps=20,
+        final_lr=1e-4,
+        save_every=10,
+        log_every=5,
+        device="cpu",
+    )
+    return dataclasses.replace(base, **kw)
+
+
+def test_stats_train_checkpoint_and_loss_falls(dataset, tmp_path):
+    assert (dataset / "meta/acot_norm_stats.json").is_file()
+    result = train(config(dataset, tmp_path / "run", steps=40, save_every=20), progress=False)
+    losses = result["losses"]
+    first, last = sum(losses[:5]) / 5, sum(losses[-5:]) / 5
+    assert last < first * 0.7, f"loss {first:.3f} -> {last:.3f}"
+    assert [p.name for p in list_checkpoints(tmp_path / "run")] == ["step_000020", "step_000040"]
+    ck = latest_checkpoint(tmp_path / "run")
+    saved = json.loads((ck / "config.json").read_text())
+    assert ModelConfig.from_dict(saved["model"]) == make_config("acot", "tiny")
+    assert json.loads((ck / "norm_stats.json").read_text())["mode"] == "quantile"
+    metrics = [json.loads(line) for line in (tmp_path / "run/metrics.jsonl").read_text().splitlines()]
+    assert metrics[-1]["step"] == 40 and {"loss", "lr", "samples_per_s", "grad_norm"} <= set(metrics[-1])
+    policy = ACoTPolicy(make_config("acot", "tiny"))
+    load_weights(ck, policy, "ema")  # EMA weights load into a fresh model
+
+
+def test_resume_matches_an_uninterrupted_run(dataset, tmp_path):
+    full = train(config(dataset, tmp_path / "full"), progress=False)["losses"]
+    first = train(config(dataset, tmp_path / "split", steps=20, save_every=10), progress=False)
+    # Simulate the interruption after step 10: drop the step-20 checkpoint, resume from step 10.
+    import shutil
+
+    shutil.rmtree(tmp_path / "split/step_000020")
+    resumed = train(config(dataset, tmp_path / "split", resume=True), progress=False)["losses"]
+    assert len(resumed) == 10
+    torch.testing.assert_close(torch.tensor(first["losses"][:10] + resumed), torch.tensor(full), rtol=1e-4, atol=1e-5)
+
+
+def test_existing_run_is_not_overwritten(dataset, tmp_path):
+    train(config(dataset, tmp_path / "run", steps=10), progress=False)
+    with pytest.raises(FileExistsError, match="--resume"):
+        train(config(dataset, tmp_path / "run", steps=10), progress=False)
+
+
+def test_crash_mid_checkpoint_leaves_no_checkpoint(dataset, tmp_path, monkeypatch):
+    train(config(dataset, tmp_path / "run", steps=10), progress=False)
+    before = list_checkpoints(tmp_path / "run")
+    real = ckpt_mod.save_file
+
+    def crash(tensors, path, *a, **k):
+        if str(path).endswith("ema.safetensors"):
+            raise OSError("disk full")
+        return real(tensors, path, *a, **k)
+
+    monkeypatch.setattr(ckpt_mod, "save_file", crash)
+    with pytest.raises(OSError, match="disk full"):
+        train(config(dataset, tmp_path / "run", steps=20, resume=True), progress=False)
+    assert list_checkpoints(tmp_path / "run") == before
+    assert not [p for p in (tmp_path / "run").iterdir() if p.name.startswith(".tmp")]
+
+
+def test_mismatched_checkpoint_is_an_error(dataset, tmp_path):
+    train(config(dataset, tmp_path / "run", steps=10), progress=False)
+    other = ACoTPolicy(make_config("pi05", "tiny"))
+    with pytest.raises(CheckpointError, match="unexpected"):
+        load_weights(latest_checkpoint(tmp_path / "run"), other)
+    (latest_checkpoint(tmp_path / "run") / "ema.safetensors").unlink()
+    with pytest.raises(CheckpointError, match="incomplete"):
+        load_weights(latest_checkpoint(tmp_path / "run"), other)
+
+
+def test_missing_stats_is_named(tmp_path):
+    root = write_dataset(tmp_path / "ds", episodes=1, length=8)
+    with pytest.raises(FileNotFoundError, match="acot stats"):
+        train(config(root, tmp_path / "run"), progress=False)
+
+
+def test_train_cli_with_overrides(dataset, tmp_path, capsys):
+    main(
+        [
+            "train",
+            "tiny",
+            "--data.root",
+            str(dataset),
+            "--steps",
+            "3",
+            "--batch-size",
+            "2",
+            "--save-every",
+            "3",
+            "--out-dir",
+            str(tmp_path / "cli"),
+            "--device",
+            "cpu",
+        ]
+    )
+    assert "final loss" in capsys.readouterr().out
+    assert latest_checkpoint(tmp_path / "cli").name == "step_000003"
