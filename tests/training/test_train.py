@@ -129,3 +129,60 @@ def test_train_cli_with_overrides(dataset, tmp_path, capsys):
     )
     assert "final loss" in capsys.readouterr().out
     assert latest_checkpoint(tmp_path / "cli").name == "step_000003"
+
+
+def _run_torchrun(dataset, out, nproc):
+    import os
+    import subprocess
+    import sys
+
+    args = [
+        sys.executable,
+        "-m",
+        "torch.distributed.run",
+        f"--nproc_per_node={nproc}",
+        "--standalone",
+        "-m",
+        "acot.cli",
+        "train",
+        "tiny",
+        "--data.root",
+        str(dataset),
+        "--data.delta-mask",
+        "True",
+        "True",
+        "True",
+        "False",
+        "--steps",
+        "4",
+        "--batch-size",
+        "4",
+        "--log-every",
+        "1",
+        "--save-every",
+        "4",
+        "--peak-lr",
+        "1e-3",
+        "--warmup-steps",
+        "1",
+        "--out-dir",
+        str(out),
+        "--device",
+        "cpu",
+    ]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    subprocess.run(args, check=True, env=env, capture_output=True, timeout=600)
+    return [json.loads(line)["loss"] for line in (out / "metrics.jsonl").read_text().splitlines()]
+
+
+def test_two_process_ddp_matches_one_process(dataset, tmp_path):
+    """gloo, 2 processes x 2 samples vs 1 process x 4 samples: same batches, noise, losses and weights."""
+    one = _run_torchrun(dataset, tmp_path / "one", 1)
+    two = _run_torchrun(dataset, tmp_path / "two", 2)
+    torch.testing.assert_close(torch.tensor(two), torch.tensor(one), rtol=2e-3, atol=1e-4)
+    from safetensors.torch import load_file
+
+    w1 = load_file(latest_checkpoint(tmp_path / "one") / "model.safetensors")
+    w2 = load_file(latest_checkpoint(tmp_path / "two") / "model.safetensors")
+    for key in w1:
+        torch.testing.assert_close(w2[key], w1[key], rtol=1e-3, atol=1e-4)

@@ -25,11 +25,11 @@ from acot.models.layers import RMSNorm, attention, merge_heads, rope, rope_table
 class AttentionBlock(nn.Module):
     """x + o(Attn(q(norm(x)), k(norm(z)), v(norm(z)))); self-attention when z is None."""
 
-    def __init__(self, width: int, num_heads: int):
+    def __init__(self, width: int, num_heads: int, cross: bool = True):
         super().__init__()
         self.num_heads = num_heads
         self.norm_q = RMSNorm(width)
-        self.norm_kv = RMSNorm(width)
+        self.norm_kv = RMSNorm(width) if cross else None
         self.q_proj = nn.Linear(width, width, bias=False)
         self.k_proj = nn.Linear(width, width, bias=False)
         self.v_proj = nn.Linear(width, width, bias=False)
@@ -45,6 +45,8 @@ class AttentionBlock(nn.Module):
     ) -> torch.Tensor:
         """x "b t d", z "b r d" (default: x), z_valid "b r" bool; x_pos "t" / z_pos "r" turn on RoPE."""
         hx = self.norm_q(x)
+        if (z is None) != (self.norm_kv is None):
+            raise ValueError("a cross-attention block needs z; a self-attention block takes none")
         hz = hx if z is None else self.norm_kv(z)
         q = split_heads(self.q_proj(hx), self.num_heads)
         k = split_heads(self.k_proj(hz), self.num_heads)
@@ -67,7 +69,7 @@ class ActionGuidedPrediction(nn.Module):
         self.explicit = AttentionBlock(w, heads) if cfg.use_ear else None
         self.implicit = AttentionBlock(w, heads) if cfg.use_iar else None
         self.fuse_in = nn.Linear(2 * w, w) if cfg.use_ear and cfg.use_iar else None
-        self.fusion = AttentionBlock(w, heads)
+        self.fusion = AttentionBlock(w, heads, cross=False)
         self.register_buffer("action_time", torch.arange(cfg.head.horizon) * float(cfg.head.shift), persistent=False)
         self.register_buffer(
             "ref_time", torch.arange(cfg.reference.horizon) * float(cfg.reference.shift), persistent=False

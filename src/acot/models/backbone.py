@@ -71,7 +71,12 @@ class VLMBackbone(nn.Module):
         super().__init__()
         self.cfg = cfg
         self.paligemma = PaliGemmaModel(paligemma_hf_config(cfg))
-        self.paligemma.language_model.norm.requires_grad_(False)  # unused: no one reads prefix outputs
+        # Nothing reads the prefix hidden states after the last layer's K/V: its attention output, MLP and the
+        # final norm never run, so they take no gradient (and DDP does not wait for one).
+        lm = self.paligemma.language_model
+        last = lm.layers[-1]
+        for unused in (lm.norm, last.self_attn.q_proj, last.self_attn.o_proj, last.post_attention_layernorm, last.mlp):
+            unused.requires_grad_(False)
         if cfg.freeze_llm:
             self.paligemma.language_model.requires_grad_(False)
 

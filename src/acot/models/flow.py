@@ -37,13 +37,15 @@ def masked_mse(pred: torch.Tensor, target: torch.Tensor, valid: torch.Tensor, di
     """Mean squared error over valid steps (and valid dims); "b t a", valid "b t", dim_mask "a" or "b a".
 
     Padded steps are excluded from numerator and denominator alike, so padding never dilutes or changes the loss.
+    Each sample's error is averaged over its own valid elements, then samples are averaged: every sample weighs
+    the same, and the loss of a batch split across data-parallel ranks averages to the loss of the whole batch.
     """
     weight = valid.to(pred.dtype)[:, :, None].expand_as(pred)
     if dim_mask is not None:
         dims = dim_mask.to(pred.dtype)
         weight = weight * (dims[None, None, :] if dims.ndim == 1 else dims[:, None, :])
     err = (pred.float() - target.float()).square() * weight
-    return err.sum() / weight.sum().clamp_min(1.0)
+    return (err.sum(dim=(1, 2)) / weight.sum(dim=(1, 2)).clamp_min(1.0)).mean()
 
 
 def sincos_time_embedding(t: torch.Tensor, dim: int, min_period: float = 4e-3, max_period: float = 4.0):

@@ -11,17 +11,20 @@ import contextlib
 import dataclasses
 import json
 import math
+import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
+import torch.distributed as dist
 from tqdm import tqdm
 
 from acot.config import ModelConfig, SizeName, make_config
 from acot.data.dataset import ACoTDataset, DataConfig, collate, default_stats_path
 from acot.data.transforms import Normalizer
 from acot.models import ACoTPolicy
+from acot.models.flow import sample_time
 from acot.training.checkpoint import latest_checkpoint, load_training_state, save_checkpoint
 
 
@@ -115,15 +118,16 @@ def step_generator(seed: int, step: int) -> torch.Generator:
 class StepBatches(torch.utils.data.Sampler):
     """Batch k = rows drawn from a generator seeded by (seed, k), with per-sample augmentation seeds."""
 
-    def __init__(self, n: int, batch: int, seed: int, start: int, stop: int):
-        self.n, self.batch, self.seed, self.start, self.stop = n, batch, seed, start, stop
+    def __init__(self, n: int, batch: int, seed: int, start: int, stop: int, part: slice = slice(None)):
+        """Yields the `part` of each global batch (a rank's slice under DDP)."""
+        self.n, self.batch, self.seed, self.start, self.stop, self.part = n, batch, seed, start, stop, part
 
     def __iter__(self):
         for k in range(self.start, self.stop):
             g = step_generator(self.seed, k)
             rows = torch.randint(0, self.n, (self.batch,), generator=g).tolist()
             seeds = torch.randint(0, 2**31, (self.batch,), generator=g).tolist()
-            yield list(zip(rows, seeds, strict=True))
+            yield list(zip(rows, seeds, strict=True))[self.part]
 
     def __len__(self) -> int:
         return self.stop - self.start
@@ -143,9 +147,40 @@ def build_policy(cfg: TrainConfig) -> ACoTPolicy:
     return policy
 
 
+class _Loss(torch.nn.Module):
+    """DDP synchronizes gradients through forward(); this makes compute_loss the forward."""
+
+    def __init__(self, policy: ACoTPolicy):
+        super().__init__()
+        self.policy = policy
+
+    def forward(self, obs, targets, **kw):
+        return self.policy.compute_loss(obs, targets, **kw)
+
+
+def _distributed() -> tuple[int, int]:
+    """(rank, world size); initializes torch.distributed when launched by torchrun with WORLD_SIZE > 1."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world == 1:
+        return 0, 1
+    if not dist.is_initialized():
+        dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
+    return dist.get_rank(), world
+
+
 def train(cfg: TrainConfig, progress: bool = True) -> dict:
-    """Train; returns {"losses": [per-step loss], "checkpoint": last checkpoint path}."""
+    """Train; returns {"losses": [per-step loss], "checkpoint": last checkpoint path}.
+
+    Under torchrun (WORLD_SIZE > 1) each rank takes its slice of every global batch (and of its noise and
+    times), gradients are averaged by DDP, and rank 0 alone writes checkpoints and metrics.
+    """
+    rank, world = _distributed()
+    if cfg.batch_size % world:
+        raise ValueError(f"batch_size={cfg.batch_size} is not divisible by the {world} processes")
     device = _device(cfg.device)
+    if device.type == "cuda" and world > 1:
+        device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")))
+        torch.cuda.set_device(device)
     stats_path = Path(cfg.norm_stats) if cfg.norm_stats else default_stats_path(cfg.data.root)
     normalizer = Normalizer.load(stats_path)
     policy = build_policy(cfg).to(device)
@@ -169,27 +204,39 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
             raise FileNotFoundError(f"--resume: no checkpoint in {out_dir}")
         start, ema = load_training_state(ckpt, policy, optimizer, scheduler)
         ema = {k: v.to(device) for k, v in ema.items()}
-    elif latest_checkpoint(out_dir) is not None:
+    elif latest_checkpoint(out_dir) is not None and rank == 0:
         raise FileExistsError(f"{out_dir} already holds checkpoints: pass --resume or choose a new --out-dir")
     config_json = {"model": policy.cfg.to_dict(), "train": _jsonable(dataclasses.asdict(cfg))}
     out_dir.mkdir(parents=True, exist_ok=True)
+    local = cfg.batch_size // world
+    mine = slice(rank * local, (rank + 1) * local)
     loader = torch.utils.data.DataLoader(
         dataset,
-        batch_sampler=StepBatches(len(dataset), cfg.batch_size, cfg.seed, start, cfg.steps),
+        batch_sampler=StepBatches(len(dataset), cfg.batch_size, cfg.seed, start, cfg.steps, mine),
         collate_fn=collate,
         num_workers=cfg.num_workers,
         persistent_workers=cfg.num_workers > 0,
     )
-    metrics = (out_dir / "metrics.jsonl").open("a")
+    forward = _Loss(policy)
+    if world > 1:
+        forward = torch.nn.parallel.DistributedDataParallel(
+            forward, device_ids=[device] if device.type == "cuda" else None
+        )
+    metrics = (out_dir / "metrics.jsonl").open("a") if rank == 0 else None
     losses, last = [], None
     autocast = torch.autocast("cuda", dtype=torch.bfloat16) if device.type == "cuda" else contextlib.nullcontext()
-    bar = tqdm(total=cfg.steps, initial=start, disable=not progress, desc="train", dynamic_ncols=True)
+    bar = tqdm(total=cfg.steps, initial=start, disable=not progress or rank > 0, desc="train", dynamic_ncols=True)
+    m = policy.cfg
     tick, seen = time.perf_counter(), 0
     policy.train()
     for step, (obs, targets) in enumerate(loader, start=start):
         obs, targets = obs.to(device), targets.to(device)
+        g = step_generator(cfg.seed + 1, step)  # noise and times of the global batch; this rank takes its slice
+        t = sample_time(cfg.batch_size, generator=g)[mine].to(device)
+        noise = torch.randn(cfg.batch_size, m.head.horizon, m.action_dim, generator=g)[mine].to(device)
+        ref_noise = torch.randn(cfg.batch_size, m.reference.horizon, m.action_dim, generator=g)[mine].to(device)
         with autocast:
-            out = policy.compute_loss(obs, targets, generator=_device_generator(cfg.seed, step, device))
+            out = forward(obs, targets, noise=noise, ref_noise=ref_noise, time=t)
         optimizer.zero_grad(set_to_none=True)
         out["loss"].backward()
         grad_norm = torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
@@ -201,12 +248,16 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
                     ema[k].lerp_(v, 1 - cfg.ema_decay)
                 else:
                     ema[k].copy_(v)
-        loss = out["loss"].item()
+        logged = torch.stack([out["loss"], out["loss_head"], out["loss_ref"]]).detach()
+        if world > 1:
+            dist.all_reduce(logged)
+            logged /= world
+        loss, loss_head, loss_ref = logged.tolist()
         losses.append(loss)
-        seen += cfg.batch_size
+        seen += local
         done = step + 1
-        if done % cfg.log_every == 0 or done == cfg.steps:
-            rate = seen / (time.perf_counter() - tick)
+        if metrics is not None and (done % cfg.log_every == 0 or done == cfg.steps):
+            rate = seen * world / (time.perf_counter() - tick)
             tick, seen = time.perf_counter(), 0
             row = {
                 "step": done,
@@ -221,7 +272,7 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
             metrics.flush()
             bar.set_postfix(loss=f"{loss:.4f}", lr=f"{row['lr']:.2e}", sps=f"{rate:.1f}")
         bar.update(1)
-        if done % cfg.save_every == 0 or done == cfg.steps:
+        if rank == 0 and (done % cfg.save_every == 0 or done == cfg.steps):
             last = save_checkpoint(
                 out_dir,
                 done,
@@ -234,12 +285,11 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
                 keep=cfg.keep_checkpoints,
             )
     bar.close()
-    metrics.close()
+    if metrics is not None:
+        metrics.close()
+    if world > 1:
+        dist.barrier()
     return {"losses": losses, "checkpoint": last}
-
-
-def _device_generator(seed: int, step: int, device: torch.device) -> torch.Generator:
-    return torch.Generator(device=device).manual_seed(seed * 7_919 + step)
 
 
 def _jsonable(x):
