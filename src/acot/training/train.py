@@ -206,7 +206,7 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
         ema = {k: v.to(device) for k, v in ema.items()}
     elif latest_checkpoint(out_dir) is not None and rank == 0:
         raise FileExistsError(f"{out_dir} already holds checkpoints: pass --resume or choose a new --out-dir")
-    config_json = {"model": policy.cfg.to_dict(), "train": _jsonable(dataclasses.asdict(cfg))}
+    config_json = {"model": policy.cfg.to_dict(), "train": dataclasses.asdict(cfg)}
     out_dir.mkdir(parents=True, exist_ok=True)
     local = cfg.batch_size // world
     mine = slice(rank * local, (rank + 1) * local)
@@ -290,11 +290,3 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
     if world > 1:
         dist.barrier()
     return {"losses": losses, "checkpoint": last}
-
-
-def _jsonable(x):
-    if isinstance(x, dict):
-        return {k: _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    return x
