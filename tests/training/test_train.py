@@ -1,5 +1,6 @@
 import dataclasses
 import json
+import math
 
 import pytest
 import torch
@@ -115,6 +116,11 @@ def test_train_cli_with_overrides(dataset, tmp_path, capsys):
             "tiny",
             "--data.root",
             str(dataset),
+            "--data.delta-mask",
+            "True",
+            "True",
+            "True",
+            "False",
             "--steps",
             "3",
             "--batch-size",
@@ -131,7 +137,14 @@ def test_train_cli_with_overrides(dataset, tmp_path, capsys):
     assert latest_checkpoint(tmp_path / "cli").name == "step_000003"
 
 
-def _run_torchrun(dataset, out, nproc):
+def test_train_refuses_stats_computed_with_other_settings(dataset, tmp_path):
+    cfg = TrainConfig(data=DataConfig(root=str(dataset)), steps=1, batch_size=2, out_dir=str(tmp_path / "x"))
+    with pytest.raises(ValueError, match="delta_mask"):
+        train(cfg, progress=False)
+    assert not (tmp_path / "x").exists()
+
+
+def _run_torchrun(dataset, out, nproc, *extra):
     import os
     import subprocess
     import sys
@@ -169,20 +182,79 @@ def _run_torchrun(dataset, out, nproc):
         str(out),
         "--device",
         "cpu",
+        *extra,
     ]
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     subprocess.run(args, check=True, env=env, capture_output=True, timeout=600)
     return [json.loads(line)["loss"] for line in (out / "metrics.jsonl").read_text().splitlines()]
 
 
-def test_two_process_ddp_matches_one_process(dataset, tmp_path):
-    """gloo, 2 processes x 2 samples vs 1 process x 4 samples: same batches, noise, losses and weights."""
-    one = _run_torchrun(dataset, tmp_path / "one", 1)
-    two = _run_torchrun(dataset, tmp_path / "two", 2)
-    torch.testing.assert_close(torch.tensor(two), torch.tensor(one), rtol=2e-3, atol=1e-4)
+@pytest.fixture(scope="module")
+def one_process_run(dataset, tmp_path_factory):
+    out = tmp_path_factory.mktemp("one")
+    return _run_torchrun(dataset, out, 1), out
+
+
+def _assert_same_run(one, one_dir, two, two_dir):
     from safetensors.torch import load_file
 
-    w1 = load_file(latest_checkpoint(tmp_path / "one") / "model.safetensors")
-    w2 = load_file(latest_checkpoint(tmp_path / "two") / "model.safetensors")
-    for key in w1:
-        torch.testing.assert_close(w2[key], w1[key], rtol=1e-3, atol=1e-4)
+    torch.testing.assert_close(torch.tensor(two), torch.tensor(one), rtol=2e-3, atol=1e-4)
+    for name in ("model.safetensors", "ema.safetensors"):
+        w1 = load_file(latest_checkpoint(one_dir) / name)
+        w2 = load_file(latest_checkpoint(two_dir) / name)
+        assert set(w1) == set(w2)
+        for key in w1:
+            torch.testing.assert_close(w2[key], w1[key], rtol=1e-3, atol=1e-4)
+
+
+def test_two_process_ddp_matches_one_process(one_process_run, dataset, tmp_path):
+    """gloo, 2 processes x 2 samples vs 1 process x 4 samples: same batches, noise, losses and weights."""
+    one, one_dir = one_process_run
+    two = _run_torchrun(dataset, tmp_path / "two", 2)
+    _assert_same_run(one, one_dir, two, tmp_path / "two")
+
+
+def test_two_process_fsdp2_matches_one_process_and_resumes(one_process_run, dataset, tmp_path):
+    """FSDP2 (sharded) on gloo: same losses and gathered weights as one process; its checkpoint is in the
+    single-process format, and an FSDP2 run resumes from it."""
+    one, one_dir = one_process_run
+    two = _run_torchrun(dataset, tmp_path / "fsdp", 2, "--fsdp")
+    _assert_same_run(one, one_dir, two, tmp_path / "fsdp")
+    policy = ACoTPolicy(make_config("acot", "tiny"))
+    load_weights(latest_checkpoint(tmp_path / "fsdp"), policy, "model")  # loads in one unsharded process
+    resumed = _run_torchrun(dataset, tmp_path / "fsdp", 2, "--fsdp", "--resume", "--steps", "6")
+    assert len(resumed) == 6 and latest_checkpoint(tmp_path / "fsdp").name == "step_000006"
+    assert all(math.isfinite(x) for x in resumed)
+
+
+def test_gradient_checkpointing_gives_the_same_gradients():
+    from acot.data.synthetic import random_observation, targets_for
+    from acot.training.memory import enable_gradient_checkpointing
+
+    cfg = make_config("acot", "tiny")
+    grads = []
+    for ckpt in (False, True):
+        torch.manual_seed(0)
+        policy = ACoTPolicy(cfg)
+        if ckpt:
+            assert enable_gradient_checkpointing(policy) == cfg.head_expert.depth + cfg.ear_expert.depth
+        g = torch.Generator().manual_seed(3)
+        obs = random_observation(cfg, 2, generator=g)
+        out = policy.compute_loss(obs, targets_for(obs, cfg), generator=g)
+        out["loss"].backward()
+        grads.append({n: p.grad.clone() for n, p in policy.named_parameters() if p.grad is not None})
+    assert set(grads[0]) == set(grads[1])
+    for name in grads[0]:
+        torch.testing.assert_close(grads[1][name], grads[0][name], rtol=1e-4, atol=1e-6)
+
+
+def test_metrics_reach_tensorboard(dataset, tmp_path):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    train(config(dataset, tmp_path / "run", steps=10, log_every=5), progress=False)
+    events = EventAccumulator(str(tmp_path / "run/tensorboard"))
+    events.Reload()
+    assert {"train/loss", "train/lr", "train/samples_per_s"} <= set(events.Tags()["scalars"])
+    assert [e.step for e in events.Scalars("train/loss")] == [5, 10]
+    rows = [json.loads(line) for line in (tmp_path / "run/metrics.jsonl").read_text().splitlines()]
+    assert [e.value for e in events.Scalars("train/loss")] == pytest.approx([r["loss"] for r in rows])

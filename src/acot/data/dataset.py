@@ -16,20 +16,8 @@ import torch
 
 from acot.config import ModelConfig
 from acot.data.lerobot import LeRobotDataset
-from acot.data.transforms import (
-    ByteTokenizer,
-    FeatureStats,
-    HFTokenizer,
-    Normalizer,
-    NormMode,
-    augment,
-    chunk_rows,
-    image_to_model,
-    make_prompt,
-    resize_with_pad,
-    to_delta,
-    tokenize,
-)
+from acot.data.pipeline import InputTransform, pad_to
+from acot.data.transforms import FeatureStats, Normalizer, NormMode, chunk_rows, to_delta
 from acot.types import ActionTargets, Observation
 
 
@@ -49,14 +37,13 @@ class DataConfig:
 
 
 def _camera_map(cfg: DataConfig, model: ModelConfig, ds: LeRobotDataset) -> dict[str, str]:
+    """Model camera name -> dataset camera key (the per-embodiment repacking of the cameras)."""
     if cfg.cameras:
         mapping = dict(cfg.cameras)
     else:
-        if len(ds.camera_keys) < len(model.image_keys):
-            # Cameras the dataset lacks are fed as masked-out black images (as openpi does for LIBERO).
-            mapping = dict(zip(model.image_keys[: len(ds.camera_keys)], ds.camera_keys, strict=True))
-        else:
-            mapping = dict(zip(model.image_keys, ds.camera_keys[: len(model.image_keys)], strict=True))
+        # Cameras the dataset lacks are fed as masked-out black images (as openpi does for LIBERO).
+        n = min(len(ds.camera_keys), len(model.image_keys))
+        mapping = dict(zip(model.image_keys[:n], ds.camera_keys[:n], strict=True))
     unknown = {k: v for k, v in mapping.items() if v not in ds.camera_keys}
     if unknown:
         raise KeyError(f"camera map {unknown} names features the dataset lacks; dataset cameras: {ds.camera_keys}")
@@ -66,8 +53,30 @@ def _camera_map(cfg: DataConfig, model: ModelConfig, ds: LeRobotDataset) -> dict
     return mapping
 
 
-def make_tokenizer(cfg: DataConfig):
-    return HFTokenizer(cfg.tokenizer) if cfg.tokenizer else ByteTokenizer()
+def stats_meta(cfg: DataConfig, model: ModelConfig) -> dict:
+    """What the statistics depend on; training refuses statistics computed with different settings."""
+    return {
+        "action_key": cfg.action_key,
+        "state_key": cfg.state_key,
+        "delta_mask": list(cfg.delta_mask),
+        "head_horizon": model.head.horizon,
+        "head_shift": model.head.shift,
+    }
+
+
+def check_stats_meta(normalizer: Normalizer, cfg: DataConfig, model: ModelConfig, source: str) -> None:
+    want = stats_meta(cfg, model)
+    have = normalizer.meta
+    if not have:
+        return  # statistics from elsewhere (e.g. a converted openpi checkpoint) carry no settings
+    # The horizon only changes which steps were counted, not what they mean: a mismatch there is harmless.
+    diff = {k: (have.get(k), v) for k, v in want.items() if k in ("action_key", "state_key", "delta_mask")
+            and have.get(k) != v}  # fmt: skip
+    if diff:
+        raise ValueError(
+            f"{source}: statistics were computed with different settings (stats, now): {diff}; "
+            "rerun `acot stats` with the training settings"
+        )
 
 
 class ACoTDataset(torch.utils.data.Dataset):
@@ -88,10 +97,15 @@ class ACoTDataset(torch.utils.data.Dataset):
             raise ValueError(f"dataset actions have {self.actions.shape[-1]} dims, the model only {model.action_dim}")
         if cfg.delta_mask and len(cfg.delta_mask) != self.actions.shape[-1]:
             raise ValueError(f"delta_mask has {len(cfg.delta_mask)} entries, the actions {self.actions.shape[-1]} dims")
-        if cfg.delta_mask and self.state is None:
-            raise ValueError(f"delta actions need the state column {cfg.state_key!r}, which the dataset lacks")
+        if (cfg.delta_mask or cfg.use_state) and self.state is None:
+            raise ValueError(
+                f"{self.ds.root}: the dataset has no state column {cfg.state_key!r} "
+                f"(features: {sorted(self.ds.features)}); set --data.state-key, or --data.use-state False"
+            )
         self.normalizer = normalizer
-        self.tokenizer = make_tokenizer(cfg)
+        self.inputs = None
+        if normalizer is not None:
+            self.inputs = InputTransform(model, normalizer, self.cameras, cfg.state_key, cfg.use_state, cfg.tokenizer)
         self._episode_end = np.zeros(len(self.ds), dtype=np.int64)
         self._task = np.zeros(len(self.ds), dtype=np.int64)
         for i, ep in enumerate(self.ds.episodes):
@@ -109,62 +123,51 @@ class ACoTDataset(torch.utils.data.Dataset):
             chunk = to_delta(chunk, self.state[row], np.asarray(self.cfg.delta_mask))
         return chunk, valid
 
-    def _pad(self, x: np.ndarray, dim: int) -> np.ndarray:
-        out = np.zeros((*x.shape[:-1], dim), dtype=np.float32)
-        out[..., : x.shape[-1]] = x
+    def frame(self, row: int) -> dict:
+        """The raw frame at `row`, under the dataset's keys (what a robot would send at inference)."""
+        out = {key: self.ds.image(key, row) for key in self.cameras.values()}
+        if self.state is not None:
+            out[self.cfg.state_key] = self.state[row]
+        out["prompt"] = self.ds.episodes[self._task[row]].task
         return out
 
     def __getitem__(self, item: int | tuple[int, int]) -> dict:
         """item: a row, or (row, augmentation seed) so that training batches are reproducible."""
         row, seed = item if isinstance(item, tuple) else (item, None)
         m, norm = self.model, self.normalizer
-        if norm is None:
+        if self.inputs is None:
             raise ValueError("ACoTDataset needs normalization statistics to produce samples; run `acot stats`")
         gen = None
-        if self.train:
+        if self.train and self.cfg.augment:
             gen = torch.Generator().manual_seed(int(torch.randint(0, 2**31, ()).item()) if seed is None else seed)
-        images, masks = {}, {}
-        for key in m.image_keys:
-            if key in self.cameras:
-                img = image_to_model(resize_with_pad(self.ds.image(self.cameras[key], row), m.vision.image_size))
-                images[key] = augment(img, gen) if self.train and self.cfg.augment else img
-                masks[key] = True
-            else:
-                images[key] = torch.full((3, m.vision.image_size, m.vision.image_size), -1.0)
-                masks[key] = False
-        state = None
-        if self.cfg.use_state and self.state is not None:
-            state = norm.normalize(self.cfg.state_key, self.state[row])
-        ep = self.ds.episodes[self._task[row]]
-        prompt = make_prompt(ep.task, state if m.discrete_state else None)
-        tokens, token_mask = tokenize(self.tokenizer, prompt, m.max_token_len, m.llm.vocab_size)
+        sample = self.inputs(self.frame(row), gen)
         head, head_valid = self.action_chunk(row, m.head.horizon, m.head.shift)
         ref, ref_valid = self.action_chunk(row, m.reference.horizon, m.reference.shift)
-        a_dim = self.actions.shape[-1]
-        sample = {
-            "images": images,
-            "image_masks": masks,
-            "tokens": torch.from_numpy(tokens),
-            "token_mask": torch.from_numpy(token_mask),
-            "state": torch.from_numpy(self._pad(np.zeros(1) if state is None else state, m.state_dim)),
-            "actions": torch.from_numpy(self._pad(norm.normalize(self.cfg.action_key, head), m.action_dim)),
-            "actions_valid": torch.from_numpy(head_valid),
-            "reference": torch.from_numpy(self._pad(norm.normalize(self.cfg.action_key, ref), m.action_dim)),
-            "reference_valid": torch.from_numpy(ref_valid),
-            "dim_mask": torch.arange(m.action_dim) < a_dim,
-        }
+        sample.update(
+            actions=torch.from_numpy(pad_to(norm.normalize(self.cfg.action_key, head), m.action_dim)),
+            actions_valid=torch.from_numpy(head_valid),
+            reference=torch.from_numpy(pad_to(norm.normalize(self.cfg.action_key, ref), m.action_dim)),
+            reference_valid=torch.from_numpy(ref_valid),
+            dim_mask=torch.arange(m.action_dim) < self.actions.shape[-1],
+        )
         return sample
 
 
-def collate(samples: list[dict]) -> tuple[Observation, ActionTargets]:
+def collate_observations(samples: list[dict]) -> Observation:
+    """InputTransform outputs -> one batched Observation."""
     stack = lambda key: torch.stack([s[key] for s in samples])  # noqa: E731
-    obs = Observation(
+    return Observation(
         images={k: torch.stack([s["images"][k] for s in samples]) for k in samples[0]["images"]},
         image_masks={k: torch.tensor([s["image_masks"][k] for s in samples]) for k in samples[0]["image_masks"]},
         tokens=stack("tokens"),
         token_mask=stack("token_mask"),
         state=stack("state"),
     )
+
+
+def collate(samples: list[dict]) -> tuple[Observation, ActionTargets]:
+    stack = lambda key: torch.stack([s[key] for s in samples])  # noqa: E731
+    obs = collate_observations(samples)
     targets = ActionTargets(
         actions=stack("actions"),
         actions_valid=stack("actions_valid"),
@@ -187,7 +190,21 @@ def compute_stats(cfg: DataConfig, model: ModelConfig, mode: NormMode | None = N
         chunk, valid = ds.action_chunk(row, model.head.horizon, model.head.shift)
         chunks.append(chunk[valid])
     stats[cfg.action_key] = FeatureStats.of(np.concatenate(chunks))
-    return Normalizer(stats, mode or cfg.norm_mode)
+    return Normalizer(stats, mode or cfg.norm_mode, meta=stats_meta(cfg, model))
+
+
+def inputs_spec(ds: ACoTDataset) -> dict:
+    """What inference needs to rebuild the transforms of this training run; stored in every checkpoint."""
+    cfg = ds.cfg
+    return {
+        "cameras": ds.cameras,
+        "state_key": cfg.state_key,
+        "use_state": cfg.use_state,
+        "action_key": cfg.action_key,
+        "delta_mask": list(cfg.delta_mask),
+        "tokenizer": cfg.tokenizer,
+        "action_dim": int(ds.actions.shape[-1]),
+    }
 
 
 def default_stats_path(root: str | Path) -> Path:

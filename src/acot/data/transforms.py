@@ -57,10 +57,11 @@ class FeatureStats:
 class Normalizer:
     """Per-feature normalization; mean_std: (x - mean) / std, quantile: [q01, q99] -> [-1, 1] (pi0.5)."""
 
-    def __init__(self, stats: dict[str, FeatureStats], mode: NormMode = "quantile"):
+    def __init__(self, stats: dict[str, FeatureStats], mode: NormMode = "quantile", meta: dict | None = None):
+        """meta: the settings the statistics were computed with (action key, delta mask, ...), kept in the JSON."""
         if mode not in ("mean_std", "quantile"):
             raise ValueError(f"normalization mode {mode!r}: choose 'mean_std' or 'quantile'")
-        self.stats, self.mode = stats, mode
+        self.stats, self.mode, self.meta = stats, mode, dict(meta or {})
 
     def _get(self, key: str) -> FeatureStats:
         if key not in self.stats:
@@ -82,6 +83,7 @@ class Normalizer:
     def to_json(self) -> dict:
         return {
             "mode": self.mode,
+            "computed_with": self.meta,
             "features": {
                 k: {f: getattr(v, f).tolist() for f in ("mean", "std", "q01", "q99")} for k, v in self.stats.items()
             },
@@ -94,7 +96,7 @@ class Normalizer:
                 k: FeatureStats(*(np.asarray(v[f], dtype=np.float64) for f in ("mean", "std", "q01", "q99")))
                 for k, v in data["features"].items()
             }
-            return cls(feats, data["mode"])
+            return cls(feats, data["mode"], data.get("computed_with"))
         except (KeyError, TypeError) as exc:
             raise ValueError(f"{source}: malformed normalization statistics (missing {exc})") from None
 

@@ -8,6 +8,7 @@ and MLP are never needed (nothing reads the prefix hidden states after the final
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -66,6 +67,19 @@ def paligemma_hf_config(cfg: ModelConfig) -> PaliGemmaConfig:
     )
 
 
+def prefix_layer(layer: nn.Module, g, h: torch.Tensor, positions, attn_mask: torch.Tensor, last: bool):
+    """One Gemma decoder layer over the prefix "b p d"; -> (h, K "b kv p dh" after RoPE, V "b kv p dh")."""
+    x = layer.input_layernorm(h)
+    sa = layer.self_attn
+    k = rope(split_heads(sa.k_proj(x), g.num_kv_heads), positions)
+    v = split_heads(sa.v_proj(x), g.num_kv_heads)
+    if last:
+        return h, k, v
+    q = rope(split_heads(sa.q_proj(x), g.num_heads), positions)
+    h = h + sa.o_proj(merge_heads(attention(q, k, v, attn_mask)))
+    return h + layer.mlp(layer.post_attention_layernorm(h)), k, v
+
+
 class VLMBackbone(nn.Module):
     def __init__(self, cfg: ModelConfig):
         super().__init__()
@@ -79,6 +93,10 @@ class VLMBackbone(nn.Module):
             unused.requires_grad_(False)
         if cfg.freeze_llm:
             self.paligemma.language_model.requires_grad_(False)
+        # Each decoder layer runs `prefix_layer` as its forward: calls then go through nn.Module.__call__, where
+        # FSDP2 unshards a layer's parameters and gradient checkpointing wraps it, with parameter names unchanged.
+        for layer in lm.layers:
+            layer.forward = functools.partial(prefix_layer, layer, cfg.llm)
 
     @property
     def language_model(self):
@@ -122,17 +140,9 @@ class VLMBackbone(nn.Module):
         attn_mask = mask[:, None, None, :]  # bidirectional over valid keys
         keys, values = [], []
         layers = self.language_model.layers
-        g = self.cfg.llm
         for i, layer in enumerate(layers):
-            x = layer.input_layernorm(h)
-            sa = layer.self_attn
-            k = rope(split_heads(sa.k_proj(x), g.num_kv_heads), positions)
-            v = split_heads(sa.v_proj(x), g.num_kv_heads)
+            last = i == len(layers) - 1  # the final layer's outputs feed nothing: only its K/V are computed
+            h, k, v = layer(h, positions, attn_mask, last)
             keys.append(k)
             values.append(v)
-            if i == len(layers) - 1:
-                break  # the final layer's outputs feed nothing
-            q = rope(split_heads(sa.q_proj(x), g.num_heads), positions)
-            h = h + sa.o_proj(merge_heads(attention(q, k, v, attn_mask)))
-            h = h + layer.mlp(layer.post_attention_layernorm(h))
         return PrefixCache(tuple(keys), tuple(values), mask, mask.long().sum(dim=1))

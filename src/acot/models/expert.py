@@ -50,6 +50,21 @@ class ExpertLayer(nn.Module):
         self.self_attn = ExpertAttention(g, w)
         self.post_attention_layernorm = AdaRMSNorm(w, w) if adarms else RMSNorm(w)
         self.mlp = GeGLU(w, g.mlp_dim)
+        self.g = g
+
+    def forward(self, x, cache_k, cache_v, positions, mask, cond):
+        """x "b s d" attends to [cache_k/v "b kv p dh", its own keys]; mask "b 1 s (p+s)"; -> "b s d"."""
+        g = self.g
+        h, gate = _norm(self.input_layernorm, x, cond)
+        sa = self.self_attn
+        q = rope(split_heads(sa.q_proj(h), g.num_heads), positions)
+        k = rope(split_heads(sa.k_proj(h), g.num_kv_heads), positions)
+        v = split_heads(sa.v_proj(h), g.num_kv_heads)
+        k = torch.cat([cache_k.to(k.dtype), k], dim=2)
+        v = torch.cat([cache_v.to(v.dtype), v], dim=2)
+        x = gated_residual(x, sa.o_proj(merge_heads(attention(q, k, v, mask))), gate)
+        h, gate = _norm(self.post_attention_layernorm, x, cond)
+        return gated_residual(x, self.mlp(h), gate)
 
 
 def _norm(norm: nn.Module, x: torch.Tensor, cond: torch.Tensor | None):
@@ -77,19 +92,9 @@ class ActionExpert(nn.Module):
         b, s, _ = x.shape
         prefix = cache.mask[:, None, :].expand(b, s, cache.mask.shape[1])
         mask = torch.cat([prefix, suffix_mask], dim=-1)[:, None]  # "b 1 s (p+s)"
-        g = self.g
-        positions = rope_tables(positions, g.head_dim)
+        positions = rope_tables(positions, self.g.head_dim)
         for i, layer in enumerate(self.layers):
-            h, gate = _norm(layer.input_layernorm, x, cond)
-            sa = layer.self_attn
-            q = rope(split_heads(sa.q_proj(h), g.num_heads), positions)
-            k = rope(split_heads(sa.k_proj(h), g.num_kv_heads), positions)
-            v = split_heads(sa.v_proj(h), g.num_kv_heads)
-            k = torch.cat([cache.keys[i].to(k.dtype), k], dim=2)
-            v = torch.cat([cache.values[i].to(v.dtype), v], dim=2)
-            x = gated_residual(x, sa.o_proj(merge_heads(attention(q, k, v, mask))), gate)
-            h, gate = _norm(layer.post_attention_layernorm, x, cond)
-            x = gated_residual(x, layer.mlp(h), gate)
+            x = layer(x, cache.keys[i], cache.values[i], positions, mask, cond)
         return _norm(self.norm, x, cond)[0]
 
 

@@ -33,8 +33,8 @@ def _state_tensors(module_state: dict[str, torch.Tensor]) -> dict[str, torch.Ten
     return {k: v.detach().contiguous().cpu() for k, v in module_state.items()}
 
 
-def _optimizer_to_files(opt: torch.optim.Optimizer) -> tuple[dict[str, torch.Tensor], dict]:
-    sd = opt.state_dict()
+def _optimizer_to_files(sd: dict) -> tuple[dict[str, torch.Tensor], dict]:
+    """An optimizer state dict (integer parameter ids) -> safetensors tensors + JSON scalars."""
     tensors, scalars = {}, {}
     for pid, state in sd["state"].items():
         for key, value in state.items():
@@ -45,7 +45,7 @@ def _optimizer_to_files(opt: torch.optim.Optimizer) -> tuple[dict[str, torch.Ten
     return tensors, {"param_groups": sd["param_groups"], "scalars": scalars}
 
 
-def _optimizer_from_files(opt: torch.optim.Optimizer, tensors: dict[str, torch.Tensor], meta: dict) -> None:
+def _optimizer_from_files(tensors: dict[str, torch.Tensor], meta: dict) -> dict:
     state: dict[int, dict] = {}
     for name, value in tensors.items():
         pid, key = name.split(".", 1)
@@ -53,33 +53,34 @@ def _optimizer_from_files(opt: torch.optim.Optimizer, tensors: dict[str, torch.T
     for name, value in meta["scalars"].items():
         pid, key = name.split(".", 1)
         state.setdefault(int(pid), {})[key] = value
-    opt.load_state_dict({"state": state, "param_groups": meta["param_groups"]})
+    return {"state": state, "param_groups": meta["param_groups"]}
 
 
 def save_checkpoint(
     out_dir: str | Path,
     step: int,
-    model: torch.nn.Module,
+    model: dict[str, torch.Tensor],
     ema: dict[str, torch.Tensor],
-    optimizer: torch.optim.Optimizer,
-    scheduler: torch.optim.lr_scheduler.LRScheduler,
+    optimizer: dict,
+    scheduler: dict,
     config: dict,
     norm_stats: dict,
     keep: int | None = None,
 ) -> Path:
+    """model / ema: full state dicts; optimizer / scheduler: their `state_dict()` (integer parameter ids)."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     final = out_dir / f"step_{step:06d}"
     tmp = Path(tempfile.mkdtemp(prefix=f".tmp_step_{step:06d}_", dir=out_dir))
     try:
-        save_file(_state_tensors(model.state_dict()), tmp / "model.safetensors")
+        save_file(_state_tensors(model), tmp / "model.safetensors")
         save_file(_state_tensors(ema), tmp / "ema.safetensors")
         opt_tensors, opt_meta = _optimizer_to_files(optimizer)
         rng = {"torch_cpu": torch.get_rng_state()}
         if torch.cuda.is_available():
             rng["torch_cuda"] = torch.cuda.get_rng_state()
         save_file({**opt_tensors, **{f"rng.{k}": v for k, v in rng.items()}}, tmp / "optimizer.safetensors")
-        state = {"step": step, "scheduler": scheduler.state_dict(), "optimizer": opt_meta}
+        state = {"step": step, "scheduler": scheduler, "optimizer": opt_meta}
         (tmp / "train_state.json").write_text(json.dumps(state))
         (tmp / "config.json").write_text(json.dumps(config, indent=2))
         (tmp / "norm_stats.json").write_text(json.dumps(norm_stats, indent=2))
@@ -121,33 +122,40 @@ def check_checkpoint(path: str | Path) -> Path:
     return path
 
 
-def load_weights(path: str | Path, model: torch.nn.Module, which: str = "ema") -> None:
-    """Load `ema` (default) or `model` weights; every tensor must be present with the right shape."""
-    path = check_checkpoint(path)
-    tensors = load_file(path / f"{which}.safetensors")
-    own = model.state_dict()
+def check_state_fits(own: dict[str, torch.Tensor], tensors: dict[str, torch.Tensor], source: str) -> None:
+    """Every tensor of the model present with the right shape, and nothing else; else a CheckpointError."""
     missing = sorted(set(own) - set(tensors))
     unexpected = sorted(set(tensors) - set(own))
     mismatched = [k for k in set(own) & set(tensors) if own[k].shape != tensors[k].shape]
     if missing or unexpected or mismatched:
         raise CheckpointError(
-            f"{path / (which + '.safetensors')}: does not fit the model: missing {missing[:5]}"
+            f"{source}: does not fit the model: missing {missing[:5]}"
             f"{'...' if len(missing) > 5 else ''}, unexpected {unexpected[:5]}, shape mismatch {mismatched[:5]}"
         )
+
+
+def load_weights(path: str | Path, model: torch.nn.Module, which: str = "ema") -> None:
+    """Load `ema` (default) or `model` weights; every tensor must be present with the right shape."""
+    path = check_checkpoint(path)
+    tensors = load_file(path / f"{which}.safetensors")
+    check_state_fits(model.state_dict(), tensors, str(path / f"{which}.safetensors"))
     model.load_state_dict(tensors)
 
 
-def load_training_state(path: str | Path, model, optimizer, scheduler) -> tuple[int, dict[str, torch.Tensor]]:
-    """Restore model, optimizer, scheduler and RNG; -> (step, ema weights)."""
+def load_training_state(path: str | Path) -> dict:
+    """-> {"step", "model", "ema", "optimizer", "scheduler"} state dicts, and restores the RNG."""
     path = check_checkpoint(path)
-    load_weights(path, model, "model")
-    ema = load_file(path / "ema.safetensors")
     state = json.loads((path / "train_state.json").read_text())
     blob = load_file(path / "optimizer.safetensors")
     rng = {k[4:]: v for k, v in blob.items() if k.startswith("rng.")}
-    _optimizer_from_files(optimizer, {k: v for k, v in blob.items() if not k.startswith("rng.")}, state["optimizer"])
-    scheduler.load_state_dict(state["scheduler"])
+    optimizer = _optimizer_from_files({k: v for k, v in blob.items() if not k.startswith("rng.")}, state["optimizer"])
     torch.set_rng_state(rng["torch_cpu"])
     if "torch_cuda" in rng and torch.cuda.is_available():
         torch.cuda.set_rng_state(rng["torch_cuda"])
-    return int(state["step"]), ema
+    return {
+        "step": int(state["step"]),
+        "model": load_file(path / "model.safetensors"),
+        "ema": load_file(path / "ema.safetensors"),
+        "optimizer": optimizer,
+        "scheduler": state["scheduler"],
+    }

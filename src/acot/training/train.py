@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import json
 import math
 import os
 import time
@@ -21,11 +20,14 @@ import torch.distributed as dist
 from tqdm import tqdm
 
 from acot.config import ModelConfig, SizeName, make_config
-from acot.data.dataset import ACoTDataset, DataConfig, collate, default_stats_path
+from acot.data.dataset import ACoTDataset, DataConfig, check_stats_meta, collate, default_stats_path, inputs_spec
 from acot.data.transforms import Normalizer
 from acot.models import ACoTPolicy
 from acot.models.flow import sample_time
-from acot.training.checkpoint import latest_checkpoint, load_training_state, save_checkpoint
+from acot.training.checkpoint import check_state_fits, latest_checkpoint, load_training_state, save_checkpoint
+from acot.training.distributed import Replicated, Sharded, init_distributed
+from acot.training.memory import enable_gradient_checkpointing
+from acot.training.metrics import MetricsLogger
 
 
 @dataclass(frozen=True)
@@ -54,6 +56,10 @@ class TrainConfig:
     num_workers: int = 0
     resume: bool = False
     device: str = "auto"
+    gradient_checkpointing: bool = False  # recompute layer activations in backward: less memory, ~30% slower
+    fsdp: bool = False  # FSDP2 sharding under torchrun (the paper-size model); DDP otherwise
+    tensorboard: bool = True  # event files under OUT_DIR/tensorboard
+    wandb: bool = False  # Weights & Biases in offline mode (needs `pip install wandb`)
 
     def __post_init__(self) -> None:
         for name in ("steps", "batch_size", "decay_steps", "save_every", "log_every"):
@@ -147,34 +153,13 @@ def build_policy(cfg: TrainConfig) -> ACoTPolicy:
     return policy
 
 
-class _Loss(torch.nn.Module):
-    """DDP synchronizes gradients through forward(); this makes compute_loss the forward."""
-
-    def __init__(self, policy: ACoTPolicy):
-        super().__init__()
-        self.policy = policy
-
-    def forward(self, obs, targets, **kw):
-        return self.policy.compute_loss(obs, targets, **kw)
-
-
-def _distributed() -> tuple[int, int]:
-    """(rank, world size); initializes torch.distributed when launched by torchrun with WORLD_SIZE > 1."""
-    world = int(os.environ.get("WORLD_SIZE", "1"))
-    if world == 1:
-        return 0, 1
-    if not dist.is_initialized():
-        dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
-    return dist.get_rank(), world
-
-
 def train(cfg: TrainConfig, progress: bool = True) -> dict:
     """Train; returns {"losses": [per-step loss], "checkpoint": last checkpoint path}.
 
     Under torchrun (WORLD_SIZE > 1) each rank takes its slice of every global batch (and of its noise and
     times), gradients are averaged by DDP, and rank 0 alone writes checkpoints and metrics.
     """
-    rank, world = _distributed()
+    rank, world = init_distributed()
     if cfg.batch_size % world:
         raise ValueError(f"batch_size={cfg.batch_size} is not divisible by the {world} processes")
     device = _device(cfg.device)
@@ -184,7 +169,20 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
     stats_path = Path(cfg.norm_stats) if cfg.norm_stats else default_stats_path(cfg.data.root)
     normalizer = Normalizer.load(stats_path)
     policy = build_policy(cfg).to(device)
+    check_stats_meta(normalizer, cfg.data, policy.cfg, str(stats_path))
     dataset = ACoTDataset(cfg.data, policy.cfg, normalizer, train=True)
+    out_dir = Path(cfg.out_dir)
+    resume_from = None
+    if cfg.resume:
+        resume_from = latest_checkpoint(out_dir)
+        if resume_from is None:
+            raise FileNotFoundError(f"--resume: no checkpoint in {out_dir}")
+    elif latest_checkpoint(out_dir) is not None:
+        raise FileExistsError(f"{out_dir} already holds checkpoints: pass --resume or choose a new --out-dir")
+    if cfg.gradient_checkpointing:
+        enable_gradient_checkpointing(policy)
+    layout = (Sharded(policy, device, world, mixed_bf16=device.type == "cuda") if cfg.fsdp
+              else Replicated(policy, device, world))  # fmt: skip
     params = [p for p in policy.parameters() if p.requires_grad]
     decay = [p for p in params if p.ndim >= 2]
     no_decay = [p for p in params if p.ndim < 2]
@@ -197,16 +195,13 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lr_lambda(cfg))
     ema = {k: v.detach().clone() for k, v in policy.state_dict().items()}
     start = 0
-    out_dir = Path(cfg.out_dir)
-    if cfg.resume:
-        ckpt = latest_checkpoint(out_dir)
-        if ckpt is None:
-            raise FileNotFoundError(f"--resume: no checkpoint in {out_dir}")
-        start, ema = load_training_state(ckpt, policy, optimizer, scheduler)
-        ema = {k: v.to(device) for k, v in ema.items()}
-    elif latest_checkpoint(out_dir) is not None and rank == 0:
-        raise FileExistsError(f"{out_dir} already holds checkpoints: pass --resume or choose a new --out-dir")
-    config_json = {"model": policy.cfg.to_dict(), "train": dataclasses.asdict(cfg)}
+    if resume_from is not None:
+        state = load_training_state(resume_from)
+        check_state_fits(policy.state_dict(), state["model"], str(resume_from / "model.safetensors"))
+        ema = layout.load(state, optimizer)
+        scheduler.load_state_dict(state["scheduler"])
+        start = state["step"]
+    config_json = {"model": policy.cfg.to_dict(), "train": dataclasses.asdict(cfg), "inputs": inputs_spec(dataset)}
     out_dir.mkdir(parents=True, exist_ok=True)
     local = cfg.batch_size // world
     mine = slice(rank * local, (rank + 1) * local)
@@ -217,12 +212,8 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
         num_workers=cfg.num_workers,
         persistent_workers=cfg.num_workers > 0,
     )
-    forward = _Loss(policy)
-    if world > 1:
-        forward = torch.nn.parallel.DistributedDataParallel(
-            forward, device_ids=[device] if device.type == "cuda" else None
-        )
-    metrics = (out_dir / "metrics.jsonl").open("a") if rank == 0 else None
+    forward = layout.forward
+    metrics = MetricsLogger(out_dir, cfg.tensorboard, cfg.wandb, config_json) if rank == 0 else None
     losses, last = [], None
     autocast = torch.autocast("cuda", dtype=torch.bfloat16) if device.type == "cuda" else contextlib.nullcontext()
     bar = tqdm(total=cfg.steps, initial=start, disable=not progress or rank > 0, desc="train", dynamic_ncols=True)
@@ -240,6 +231,9 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
         optimizer.zero_grad(set_to_none=True)
         out["loss"].backward()
         grad_norm = torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
+        if hasattr(grad_norm, "full_tensor"):  # FSDP2: the norm is a DTensor over the shards
+            grad_norm = grad_norm.full_tensor()
+        grad_norm = float(grad_norm)
         optimizer.step()
         scheduler.step()
         with torch.no_grad():
@@ -262,28 +256,22 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
             row = {
                 "step": done,
                 "loss": loss,
-                "loss_head": out["loss_head"].item(),
-                "loss_ref": out["loss_ref"].item(),
+                "loss_head": loss_head,
+                "loss_ref": loss_ref,
                 "lr": scheduler.get_last_lr()[0],
-                "grad_norm": float(grad_norm),
+                "grad_norm": grad_norm,
                 "samples_per_s": rate,
             }
-            metrics.write(json.dumps(row) + "\n")
-            metrics.flush()
+            metrics.log(row)
             bar.set_postfix(loss=f"{loss:.4f}", lr=f"{row['lr']:.2e}", sps=f"{rate:.1f}")
         bar.update(1)
-        if rank == 0 and (done % cfg.save_every == 0 or done == cfg.steps):
-            last = save_checkpoint(
-                out_dir,
-                done,
-                policy,
-                ema,
-                optimizer,
-                scheduler,
-                config_json,
-                normalizer.to_json(),
-                keep=cfg.keep_checkpoints,
-            )
+        if done % cfg.save_every == 0 or done == cfg.steps:
+            # Gathering the full state is collective under FSDP2: every rank takes part, rank 0 writes.
+            model_state, ema_state = layout.model_state(), layout.full(ema)
+            opt_state = layout.optimizer_state(optimizer)
+            if rank == 0:
+                last = save_checkpoint(out_dir, done, model_state, ema_state, opt_state, scheduler.state_dict(),
+                                       config_json, normalizer.to_json(), keep=cfg.keep_checkpoints)  # fmt: skip
     bar.close()
     if metrics is not None:
         metrics.close()

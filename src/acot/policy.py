@@ -1,0 +1,111 @@
+"""The one small interface between a policy and whatever drives it (a simulator rollout, a robot, a server).
+
+    policy.infer(frame) -> {"actions": "t a" float32, "coarse_actions": "t_ref a" (EAR models), "policy_timing"}
+
+A frame carries the dataset's keys (camera keys -> uint8 "h w c", the state key -> vector, "prompt" -> str);
+the returned actions are in the dataset's action space, ready to execute. `CheckpointPolicy` runs a trained
+checkpoint in this process with the same input/output transforms as training; the serving client offers the
+same `infer`, so a rollout runs unchanged against a remote policy server.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+from typing import Protocol
+
+import numpy as np
+import torch
+
+from acot.config import ModelConfig
+from acot.data.dataset import collate_observations
+from acot.data.pipeline import InputTransform, OutputTransform
+from acot.data.transforms import Normalizer
+from acot.models import ACoTPolicy
+from acot.training.checkpoint import CheckpointError, check_checkpoint, load_weights
+
+
+class Policy(Protocol):
+    metadata: dict
+
+    def infer(self, frame: dict) -> dict: ...
+
+
+def load_checkpoint_parts(path: str | Path) -> tuple[ModelConfig, dict, Normalizer, dict]:
+    """-> (model config, inputs spec, normalizer, whole config.json) of a checkpoint, errors naming the file."""
+    path = check_checkpoint(path)
+    try:
+        config = json.loads((path / "config.json").read_text())
+        model_cfg = ModelConfig.from_dict(config["model"])
+        spec = config["inputs"]
+    except (json.JSONDecodeError, KeyError, TypeError, ValueError) as exc:
+        raise CheckpointError(f"{path / 'config.json'}: malformed checkpoint config ({exc!r})") from None
+    try:
+        normalizer = Normalizer.from_json(json.loads((path / "norm_stats.json").read_text()), str(path))
+    except json.JSONDecodeError as exc:
+        raise CheckpointError(f"{path / 'norm_stats.json'}: not valid JSON ({exc})") from None
+    return model_cfg, spec, normalizer, config
+
+
+class CheckpointPolicy:
+    """A trained checkpoint in this process. weights: "ema" (default, as the paper evaluates) or "model"."""
+
+    def __init__(
+        self,
+        checkpoint: str | Path,
+        weights: str = "ema",
+        device: str = "cpu",
+        num_steps: int | None = None,
+        ref_num_steps: int | None = None,
+        seed: int = 0,
+    ):
+        self.path = Path(checkpoint)
+        self.cfg, self.spec, self.normalizer, config = load_checkpoint_parts(checkpoint)
+        self.device = torch.device(device)
+        self.model = ACoTPolicy(self.cfg)
+        load_weights(checkpoint, self.model, weights)
+        self.model.to(self.device).eval()
+        s = self.spec
+        self.inputs = InputTransform(self.cfg, self.normalizer, s["cameras"], s["state_key"], s["use_state"],
+                                     s["tokenizer"])  # fmt: skip
+        self.outputs = OutputTransform(self.normalizer, s["action_key"], tuple(s["delta_mask"]))
+        self.num_steps, self.ref_num_steps = num_steps, ref_num_steps
+        self.generator = torch.Generator().manual_seed(seed)
+        self.metadata = {
+            "policy": "acot-vla",
+            "checkpoint": str(self.path),
+            "preset": config.get("train", {}).get("model", ""),
+            "frame_keys": self.inputs.frame_keys,
+            "action_dim": s["action_dim"],
+            "action_horizon": self.cfg.head.horizon,
+            "reference_horizon": self.cfg.reference.horizon if self.cfg.use_ear else 0,
+        }
+
+    @torch.no_grad()
+    def infer_batch(self, frames: list[dict]) -> list[dict]:
+        start = time.perf_counter()
+        obs = collate_observations([self.inputs(f) for f in frames]).to(self.device)
+        b, m = len(frames), self.cfg
+        noise = torch.randn(b, m.head.horizon, m.action_dim, generator=self.generator)
+        ref_noise = torch.randn(b, m.reference.horizon, m.action_dim, generator=self.generator)
+        out = self.model.sample_actions(obs, noise=noise.to(self.device), ref_noise=ref_noise.to(self.device),
+                                        num_steps=self.num_steps, ref_num_steps=self.ref_num_steps)  # fmt: skip
+        ms = (time.perf_counter() - start) * 1000 / b
+        replies = []
+        for i, frame in enumerate(frames):
+            state = frame.get(self.spec["state_key"])
+            reply = {"actions": self.outputs(out["actions"][i].float().cpu().numpy(), state)}
+            if out.get("coarse_actions") is not None:
+                reply["coarse_actions"] = self.outputs(out["coarse_actions"][i].float().cpu().numpy(), state)
+            reply["policy_timing"] = {"infer_ms": ms}
+            replies.append(reply)
+        return replies
+
+    def infer(self, frame: dict) -> dict:
+        return self.infer_batch([frame])[0]
+
+
+def as_numpy_frame(frame: dict) -> dict:
+    """Lists from JSON/msgpack -> numpy arrays, leaving strings alone."""
+    return {k: v if isinstance(v, str) else np.asarray(v) for k, v in frame.items()}

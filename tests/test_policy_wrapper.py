@@ -1,0 +1,100 @@
+"""The inference wrapper: same transforms as training, actions back in the dataset's action space."""
+
+import numpy as np
+import pytest
+import torch
+
+from acot.cli import main
+from acot.data.dataset import ACoTDataset, DataConfig
+from acot.data.transforms import Normalizer
+from acot.policy import CheckpointPolicy
+from acot.training.checkpoint import CheckpointError, latest_checkpoint
+from acot.training.train import TrainConfig, train
+from tests.data.helpers import write_dataset
+
+DELTA = (True, True, True, False)
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory):
+    root = write_dataset(tmp_path_factory.mktemp("data") / "ds", episodes=2, length=16)
+    main(["stats", "--root", str(root), "--delta-mask", *map(str, DELTA)])
+    out = tmp_path_factory.mktemp("run")
+    cfg = TrainConfig(data=DataConfig(root=str(root), delta_mask=DELTA), out_dir=str(out), steps=2, batch_size=2,
+                      save_every=2, device="cpu", tensorboard=False)  # fmt: skip
+    train(cfg, progress=False)
+    return root, latest_checkpoint(out)
+
+
+def test_policy_matches_the_training_transforms(checkpoint):
+    root, ckpt = checkpoint
+    policy = CheckpointPolicy(ckpt, seed=0)
+    ds = ACoTDataset(DataConfig(root=str(root), delta_mask=DELTA), policy.cfg, policy.normalizer, train=False)
+    frame = ds.frame(5)
+    assert set(policy.metadata["frame_keys"]) == set(frame)
+    sample = ds[5]
+    inputs = policy.inputs(frame)
+    for key in ("tokens", "token_mask", "state"):
+        torch.testing.assert_close(inputs[key], sample[key])
+    # The model's output, un-normalized and with the state added back on the delta dims.
+    torch.manual_seed(0)
+    reply = policy.infer(frame)
+    assert reply["actions"].shape == (policy.cfg.head.horizon, 4) and reply["actions"].dtype == np.float32
+    assert reply["coarse_actions"].shape == (policy.cfg.reference.horizon, 4)
+    again = CheckpointPolicy(ckpt, seed=0).infer(frame)
+    np.testing.assert_array_equal(reply["actions"], again["actions"])
+    norm_chunk = ds.normalizer.normalize("action", reply["actions"] - np.where(DELTA, frame["observation.state"], 0))
+    raw_back = policy.outputs(norm_chunk.astype(np.float32), frame["observation.state"])
+    np.testing.assert_allclose(raw_back, reply["actions"], rtol=1e-4, atol=1e-4)
+
+
+def test_output_transform_inverts_the_training_targets(checkpoint):
+    root, ckpt = checkpoint
+    policy = CheckpointPolicy(ckpt)
+    ds = ACoTDataset(DataConfig(root=str(root), delta_mask=DELTA), policy.cfg, policy.normalizer, train=False)
+    row = 3
+    target = ds[row]["actions"].numpy()
+    raw = policy.outputs(target, ds.frame(row)["observation.state"])
+    expected = ds.actions[np.minimum(row + np.arange(policy.cfg.head.horizon), ds._episode_end[row] - 1)]
+    np.testing.assert_allclose(raw, expected, rtol=1e-4, atol=1e-4)
+
+
+def test_bad_frames_are_named(checkpoint):
+    _, ckpt = checkpoint
+    policy = CheckpointPolicy(ckpt)
+    key = policy.spec["cameras"][policy.cfg.image_keys[0]]
+    good = {
+        key: np.zeros((32, 40, 3), np.uint8),
+        "observation.state": np.zeros(4),
+        "prompt": "pick",
+    }
+    for k in policy.spec["cameras"].values():
+        good[k] = np.zeros((32, 40, 3), np.uint8)
+    assert policy.infer(good)["actions"].shape[-1] == 4
+    with pytest.raises(KeyError, match="observation.state"):
+        policy.infer({k: v for k, v in good.items() if k != "observation.state"})
+    with pytest.raises(ValueError, match="uint8"):
+        policy.infer({**good, key: np.zeros((32, 40, 3), np.float32)})
+    with pytest.raises(ValueError, match="finite"):
+        policy.infer({**good, "observation.state": np.array([0, np.nan, 0, 0])})
+    with pytest.raises(ValueError, match="prompt"):
+        policy.infer({**good, "prompt": 3})
+
+
+def test_broken_checkpoint_config_is_named(checkpoint, tmp_path):
+    import shutil
+
+    _, ckpt = checkpoint
+    broken = tmp_path / "ck"
+    shutil.copytree(ckpt, broken)
+    (broken / "config.json").write_text("{not json")
+    with pytest.raises(CheckpointError, match="config.json"):
+        CheckpointPolicy(broken)
+
+
+def test_normalizer_json_keeps_its_settings(checkpoint):
+    root, _ = checkpoint
+    norm = Normalizer.load(root / "meta/acot_norm_stats.json")
+    assert norm.meta["delta_mask"] == list(DELTA)
+    again = Normalizer.from_json(norm.to_json())
+    assert again.meta == norm.meta
