@@ -89,7 +89,89 @@ def train(args: list[str]) -> None:
     print(f"final loss {result['losses'][-1]:.4f}; checkpoint {result['checkpoint']}")
 
 
-COMMANDS: dict[str, Callable[..., None]] = {"params": params, "presets": presets, "demo": demo, "stats": stats}
+def collect(
+    out: str = "data/metaworld",
+    tasks: tuple[str, ...] = (),
+    episodes: int = 25,
+    image_size: int = 112,
+    workers: int = 2,
+) -> None:
+    """Scripted-expert Meta-World demonstrations as a LeRobot v3 dataset (resumable; default: the quickstart
+    subset reach / drawer-close / button-press-topdown; pass --tasks with MT10 names for more)."""
+    from acot.sim.collect import CollectConfig
+    from acot.sim.collect import collect as run_collect
+    from acot.sim.metaworld import DEFAULT_TASKS
+
+    cfg = CollectConfig(out=out, tasks=tasks or DEFAULT_TASKS, episodes=episodes, image_size=image_size,
+                        workers=workers)  # fmt: skip
+    print(f"wrote {run_collect(cfg)}")
+
+
+def _eval_config(tasks, episodes, replan, max_steps, workers, perturb, seed, videos, image_size):
+    from acot.eval.rollout import EvalConfig
+    from acot.sim.metaworld import DEFAULT_TASKS
+
+    return EvalConfig(tasks=tasks or DEFAULT_TASKS, episodes=episodes, replan=replan, max_steps=max_steps,
+                      workers=workers, perturb=perturb, seed=seed, videos=videos, image_size=image_size)  # fmt: skip
+
+
+def evaluate(
+    policy: tyro.conf.Positional[str],
+    out: str = "",
+    tasks: tuple[str, ...] = (),
+    episodes: int = 10,
+    replan: int = 5,
+    max_steps: int = 200,
+    workers: int = 2,
+    perturb: str = "",
+    seed: int = 0,
+    videos: int = 1,
+    image_size: int = 112,
+) -> None:
+    """Roll POLICY (a checkpoint folder, or ws://host:port of `acot serve`) out on Meta-World; prints success
+    per task with 95% CIs and writes OUT (default: POLICY/eval or runs/eval) with report.md, videos, plots.
+    --perturb DIM[:LEVEL] applies one robustness dimension (camera robot language light background noise
+    layout; level 1-3)."""
+    from acot.eval.report import success_table
+    from acot.eval.rollout import evaluate as run_eval
+
+    cfg = _eval_config(tasks, episodes, replan, max_steps, workers, perturb, seed, videos, image_size)
+    folder = out or (f"{policy.rstrip('/')}/eval" if "://" not in policy else "runs/eval")
+    result = run_eval(policy, cfg, folder)
+    print(success_table(result["summary"]))
+    print(f"report: {folder}/report.md")
+
+
+def robustness(
+    policy: tyro.conf.Positional[str],
+    out: str = "",
+    level: int = 2,
+    tasks: tuple[str, ...] = (),
+    episodes: int = 10,
+    replan: int = 5,
+    max_steps: int = 200,
+    workers: int = 2,
+    seed: int = 0,
+    image_size: int = 112,
+) -> None:
+    """All seven perturbation dimensions at LEVEL, printed as the paper's LIBERO-Plus table (resumable)."""
+    from acot.eval.robustness import robustness as run_robustness
+    from acot.eval.robustness import robustness_table
+
+    cfg = _eval_config(tasks, episodes, replan, max_steps, workers, "", seed, 0, image_size)
+    folder = out or (f"{policy.rstrip('/')}/robustness" if "://" not in policy else "runs/robustness")
+    print(robustness_table({policy: run_robustness(policy, cfg, folder, level)}))
+
+
+COMMANDS: dict[str, Callable[..., None]] = {
+    "params": params,
+    "presets": presets,
+    "demo": demo,
+    "stats": stats,
+    "collect": collect,
+    "eval": evaluate,
+    "robustness": robustness,
+}
 RAW: dict[str, Callable[[list[str]], None]] = {"train": train}
 BENCH: dict[str, Callable[..., None]] = {"latency": bench_latency}
 

@@ -79,7 +79,9 @@ class CheckpointPolicy:
             "frame_keys": self.inputs.frame_keys,
             "action_dim": s["action_dim"],
             "action_horizon": self.cfg.head.horizon,
+            "action_shift": self.cfg.head.shift,
             "reference_horizon": self.cfg.reference.horizon if self.cfg.use_ear else 0,
+            "reference_shift": self.cfg.reference.shift,
         }
 
     @torch.no_grad()
@@ -105,7 +107,39 @@ class CheckpointPolicy:
     def infer(self, frame: dict) -> dict:
         return self.infer_batch([frame])[0]
 
+    def reset(self, seed: int) -> None:
+        """Reseed the sampling noise (the evaluation does this per episode, so results do not depend on which
+        worker ran which episode)."""
+        self.generator.manual_seed(seed)
+
 
 def as_numpy_frame(frame: dict) -> dict:
     """Lists from JSON/msgpack -> numpy arrays, leaving strings alone."""
     return {k: v if isinstance(v, str) else np.asarray(v) for k, v in frame.items()}
+
+
+class ChunkBroker:
+    """Executes a policy's action chunks step by step, re-querying every `replan` steps (openpi's broker).
+
+    act(frame) -> (action "a", reply or None); the reply (with the chunk and the EAR reference) comes back on
+    the steps where a new chunk was fetched.
+    """
+
+    def __init__(self, policy: Policy, replan: int):
+        if replan <= 0:
+            raise ValueError(f"replan must be positive, got {replan}")
+        self.policy, self.replan = policy, replan
+        self.reset()
+
+    def reset(self) -> None:
+        self._chunk: np.ndarray | None = None
+        self._index = 0
+
+    def act(self, frame: dict) -> tuple[np.ndarray, dict | None]:
+        reply = None
+        if self._chunk is None or self._index >= min(self.replan, len(self._chunk)):
+            reply = self.policy.infer(frame)
+            self._chunk, self._index = np.asarray(reply["actions"]), 0
+        action = self._chunk[self._index]
+        self._index += 1
+        return action, reply

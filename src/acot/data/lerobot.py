@@ -306,7 +306,7 @@ class LeRobotWriter:
             video = np.concatenate([frames[cam] for frames, _ in self._episodes])
             path = out / VIDEO_PATH.format(video_key=cam, chunk_index=0, file_index=0)
             path.parent.mkdir(parents=True)
-            _encode_video(path, video, self.fps)
+            encode_video(path, video, self.fps)
         (out / "meta/episodes/chunk-000").mkdir(parents=True)
         pq.write_table(pa.Table.from_pylist(ep_rows), out / EPISODES_PATH)
         pq.write_table(pa.table({"task_index": list(tasks.values()), "task": list(tasks)}), out / "meta/tasks.parquet")
@@ -357,7 +357,7 @@ def _png(img: np.ndarray) -> bytes:
     return buf.getvalue()
 
 
-def _encode_video(path: Path, frames: np.ndarray, fps: int) -> None:
+def encode_video(path: Path, frames: np.ndarray, fps: int) -> None:
     import av
 
     with av.open(str(path), mode="w") as container:

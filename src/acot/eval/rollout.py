@@ -1,0 +1,140 @@
+"""`acot eval`: roll a policy out in a simulator with fixed seeds and report success with confidence intervals.
+
+The policy is anything with `infer(frame)` (acot.policy.Policy): a checkpoint in this process, or a remote
+policy server through the websocket client, so the same rollout runs against both. Episodes run in worker
+processes when `workers > 1`; each episode's outcome is a pure function of (task, episode, seed), whichever
+worker runs it.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from acot.eval.stats import summarize
+from acot.policy import ChunkBroker, Policy
+from acot.sim import metaworld as mw
+from acot.sim.perturb import Perturbation
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    tasks: tuple[str, ...] = mw.DEFAULT_TASKS
+    episodes: int = 10  # per task; episode k uses configuration k of the evaluation split (unseen in training)
+    replan: int = 5  # actions executed from each chunk before the policy is asked again
+    max_steps: int = 200  # Meta-World allows 500; its scripted experts need at most ~100 on these tasks
+    workers: int = 1
+    perturb: str = ""  # DIM[:LEVEL], e.g. "camera:2"; "" = none
+    seed: int = 0  # policy noise and perturbation seed
+    videos: int = 1  # episodes per task saved as MP4 + reference-trajectory plot
+    image_size: int = 112
+    cameras: tuple[str, ...] = mw.CAMERAS
+
+    def __post_init__(self) -> None:
+        if self.episodes <= 0 or self.replan <= 0 or self.max_steps <= 0 or self.workers <= 0:
+            raise ValueError("episodes, replan, max_steps and workers must be positive")
+        if self.perturb:
+            Perturbation.parse(self.perturb)
+
+    def perturbation(self) -> Perturbation | None:
+        return Perturbation.parse(self.perturb, self.seed) if self.perturb else None
+
+
+def run_episode(env: mw.MetaWorldEnv, policy: Policy, episode: int, cfg: EvalConfig, record: bool) -> dict:
+    """One rollout; with `record`, also the camera frames, every chunk's EAR reference and the executed actions."""
+    if hasattr(policy, "reset"):
+        policy.reset(cfg.seed * 100_003 + episode)
+    broker = ChunkBroker(policy, cfg.replan)
+    frame = env.reset(episode)
+    success, latency, executed, chunks, video = False, [], [], [], []
+    while env.elapsed < cfg.max_steps and not success:
+        start = time.perf_counter()
+        action, reply = broker.act(frame)
+        if reply is not None:
+            latency.append((time.perf_counter() - start) * 1000)
+            if record:
+                chunks.append({"step": env.elapsed, "actions": np.asarray(reply["actions"]).tolist(),
+                               "coarse_actions": np.asarray(reply.get("coarse_actions", [])).tolist()})  # fmt: skip
+        if record:
+            video.append(np.concatenate([frame[mw.camera_key(c)] for c in env.cameras], axis=1))
+        executed.append(np.asarray(action, dtype=np.float32))
+        frame, success = env.step(action)
+    result = {"task": env.task, "episode": episode, "success": success, "length": env.elapsed,
+              "latency_ms": latency, "prompt": env.prompt}  # fmt: skip
+    if record:
+        video.append(np.concatenate([frame[mw.camera_key(c)] for c in env.cameras], axis=1))
+        ref_shift = getattr(policy, "metadata", {}).get("reference_shift", 2)
+        result["recording"] = {"video": np.stack(video), "executed": np.stack(executed), "chunks": chunks,
+                               "ref_shift": ref_shift}  # fmt: skip
+    return result
+
+
+# ----------------------------------------------------------------------------------------------- workers
+_WORKER: dict = {}
+
+
+def _init_worker(policy_spec: str) -> None:
+    import torch
+
+    torch.set_num_threads(1)
+    _WORKER["policy"] = make_policy(policy_spec)
+
+
+def _worker_episode(job: tuple[EvalConfig, str, int, bool]) -> dict:
+    cfg, task, episode, record = job
+    key = ("env", task)
+    if key not in _WORKER:
+        _WORKER[key] = mw.MetaWorldEnv(task, "eval", cfg.cameras, cfg.image_size, cfg.perturbation())
+    return run_episode(_WORKER[key], _WORKER["policy"], episode, cfg, record)
+
+
+def make_policy(spec: str) -> Policy:
+    """A checkpoint folder, or ws://host:port[?api_key=...] for a remote policy server."""
+    if spec.startswith(("ws://", "wss://")):
+        from acot.serving.client import PolicyClient
+
+        return PolicyClient.from_url(spec)
+    from acot.policy import CheckpointPolicy
+
+    return CheckpointPolicy(spec)
+
+
+def evaluate(policy: Policy | str, cfg: EvalConfig, out_dir: str | Path | None = None, progress: bool = True) -> dict:
+    """policy: a Policy object (runs in this process) or a spec string for make_policy (runs in workers).
+
+    -> {"summary": ..., "episodes": [...]}; with out_dir, also writes results.json, report.md, videos and plots.
+    """
+    jobs = [(cfg, t, e, e < cfg.videos) for t in cfg.tasks for e in range(cfg.episodes)]
+    results = []
+    bar = tqdm(total=len(jobs), desc="eval", disable=not progress, dynamic_ncols=True)
+    if isinstance(policy, str) and cfg.workers > 1:
+        with mp.get_context("spawn").Pool(cfg.workers, _init_worker, (policy,)) as pool:
+            for r in pool.imap_unordered(_worker_episode, jobs):
+                results.append(r)
+                bar.update(1)
+    else:
+        policy = make_policy(policy) if isinstance(policy, str) else policy
+        envs: dict[str, mw.MetaWorldEnv] = {}
+        for _, task, episode, record in jobs:
+            if task not in envs:
+                envs[task] = mw.MetaWorldEnv(task, "eval", cfg.cameras, cfg.image_size, cfg.perturbation())
+            results.append(run_episode(envs[task], policy, episode, cfg, record))
+            bar.update(1)
+        for env in envs.values():
+            env.close()
+    bar.close()
+    order = {(t, e): i for i, (_, t, e, _) in enumerate(jobs)}
+    results.sort(key=lambda r: order[(r["task"], r["episode"])])
+    out = {"config": asdict(cfg), "summary": summarize(results), "episodes": results}
+    if out_dir is not None:
+        from acot.eval.report import write_report
+
+        write_report(out, Path(out_dir))
+    for r in results:
+        r.pop("recording", None)
+    return out

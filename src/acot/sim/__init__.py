@@ -1,0 +1,1 @@
+"""Simulator adapters (Meta-World by default, LIBERO optional), expert demonstrations and perturbations."""

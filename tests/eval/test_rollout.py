@@ -1,0 +1,86 @@
+"""Evaluation harness: statistics on a scripted policy whose outcomes are known, and the report artifacts."""
+
+import json
+
+import av
+import numpy as np
+import pytest
+
+from acot.eval.rollout import EvalConfig, evaluate
+from acot.eval.stats import mean_interval, summarize, wilson_interval
+from acot.policy import ChunkBroker
+
+
+class OraclePolicy:
+    """Meta-World's scripted expert for the episodes in `good`, a frozen arm otherwise: known outcomes."""
+
+    metadata = {"reference_shift": 2}
+
+    def __init__(self, envs: dict, good: set[int]):
+        self.envs, self.good, self.episode = envs, good, None
+
+    def reset(self, seed: int) -> None:
+        self.episode = seed % 100_003
+
+    def infer(self, frame: dict) -> dict:
+        env = self.envs[frame["prompt"]]
+        action = env.expert_action() if self.episode in self.good else np.zeros(4, np.float32)
+        return {"actions": action[None], "coarse_actions": np.repeat(action[None], 3, 0)}
+
+
+def test_wilson_interval_matches_known_values():
+    assert wilson_interval(5, 10) == pytest.approx((0.2366, 0.7634), abs=1e-4)
+    assert wilson_interval(0, 10) == pytest.approx((0.0, 0.2775), abs=1e-4)
+    assert wilson_interval(10, 10) == pytest.approx((0.7225, 1.0), abs=1e-4)
+    m, lo, hi = mean_interval([0.5, 0.7, 0.6])
+    assert m == pytest.approx(0.6) and lo < 0.6 < hi
+
+
+def test_broker_replans_on_schedule():
+    calls = []
+
+    class Counting:
+        def infer(self, frame):
+            calls.append(frame["t"])
+            return {"actions": np.arange(10)[:, None] + 100 * len(calls)}
+
+    broker = ChunkBroker(Counting(), replan=3)
+    actions = [broker.act({"t": t})[0][0] for t in range(7)]
+    assert calls == [0, 3, 6] and actions == [100, 101, 102, 200, 201, 202, 300]
+
+
+def test_evaluation_statistics_on_known_outcomes(tmp_path, monkeypatch):
+    from acot.eval import rollout
+    from acot.sim import metaworld as mw
+
+    envs = {}
+    real_env = mw.MetaWorldEnv
+
+    def tracked(task, *a, **k):  # the oracle needs the env's raw state, which a frame does not carry
+        env = real_env(task, *a, **k)
+        envs[mw.instructions(task)[0]] = env
+        return env
+
+    monkeypatch.setattr(rollout.mw, "MetaWorldEnv", tracked)
+    good = {0, 2, 3}
+    cfg = EvalConfig(tasks=("reach-v3", "drawer-close-v3"), episodes=4, max_steps=120, videos=1, image_size=48)
+    out = evaluate(OraclePolicy(envs, good), cfg, tmp_path / "report", progress=False)
+    s = out["summary"]
+    for task in cfg.tasks:
+        assert s["tasks"][task]["successes"] == 3 and s["tasks"][task]["episodes"] == 4
+        assert s["tasks"][task]["ci95"] == pytest.approx(list(wilson_interval(3, 4)))
+    assert s["overall"]["success_rate"] == 0.75
+    failed = [r for r in out["episodes"] if not r["success"]]
+    assert [r["episode"] for r in failed] == [1, 1] and all(r["length"] == 120 for r in failed)
+    assert summarize(out["episodes"]) == s
+    # Report artifacts: markdown table, results.json, a decodable MP4 and a plot per recorded episode.
+    folder = tmp_path / "report"
+    assert "| reach-v3 | 75.0% |" in (folder / "report.md").read_text()
+    saved = json.loads((folder / "results.json").read_text())
+    assert saved["summary"]["overall"]["successes"] == 6
+    for task in cfg.tasks:
+        with av.open(str(folder / f"videos/{task}_ep000.mp4")) as video:
+            frames = [f for f in video.decode(video=0)]
+        assert len(frames) == out["episodes"][0 if task == "reach-v3" else 4]["length"] + 1
+        assert frames[0].width == 2 * 48
+        assert (folder / f"plots/{task}_ep000.png").read_bytes()[:4] == b"\x89PNG"

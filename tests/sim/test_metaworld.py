@@ -1,0 +1,138 @@
+"""Meta-World adapter: headless rendering, scripted experts, collected datasets, perturbations."""
+
+import numpy as np
+import pytest
+
+from acot.data.lerobot import LeRobotDataset
+from acot.sim import collect as collect_mod
+from acot.sim import metaworld as mw
+from acot.sim.collect import CollectConfig, collect
+from acot.sim.perturb import DIMENSIONS, Perturbation
+
+SIZE = 64
+
+
+@pytest.fixture(scope="module")
+def env():
+    e = mw.MetaWorldEnv("reach-v3", "train", image_size=SIZE)
+    yield e
+    e.close()
+
+
+def test_env_renders_headless(env):
+    frame = env.reset(0)
+    assert set(frame) == {"observation.images.corner2", "observation.images.gripperPOV", "observation.state", "prompt"}
+    for cam in env.cameras:
+        img = frame[mw.camera_key(cam)]
+        assert img.shape == (SIZE, SIZE, 3) and img.dtype == np.uint8 and img.std() > 5  # a real picture
+    assert frame["observation.state"].shape == (4,) and frame["prompt"] == "reach the goal position"
+    nxt, _ = env.step(np.array([1.0, 0, 0, 0]))
+    assert not np.allclose(nxt["observation.state"], frame["observation.state"])
+    with pytest.raises(ValueError, match="4 finite"):
+        env.step(np.array([np.nan, 0, 0, 0]))
+
+
+def test_corner_camera_is_turned_upright(env):
+    env.reset(0)
+    raw = env.renderer
+    raw.update_scene(env.env.data, camera="corner2")
+    upside_down = raw.render()
+    np.testing.assert_array_equal(env.render("corner2"), upside_down[::-1, ::-1])
+
+
+def test_splits_use_different_configurations():
+    train = mw.MetaWorldEnv("reach-v3", "train", render=False)
+    test = mw.MetaWorldEnv("reach-v3", "eval", render=False)
+
+    def layouts(env):
+        out = []
+        for i in range(50):
+            env.reset(i)
+            out.append(np.asarray(env.env._last_rand_vec).copy())
+        return np.stack(out)
+
+    a, b = layouts(train), layouts(test)
+    assert len(np.unique(a.round(4), axis=0)) == 50  # 50 distinct goal positions per split
+    assert np.abs(a[:, None] - b[None]).max(-1).min() > 1e-4  # no evaluation goal equals a training goal
+
+
+@pytest.mark.parametrize("task", mw.DEFAULT_TASKS)
+def test_scripted_expert_succeeds(task):
+    env = mw.MetaWorldEnv(task, "train", render=False)
+    wins = sum(collect_mod.run_expert(env, e) is not None for e in range(5))
+    assert wins >= 0.9 * 5
+
+
+def test_collect_writes_a_lerobot_dataset_and_resumes(tmp_path, monkeypatch):
+    cfg = CollectConfig(out=str(tmp_path / "mw"), tasks=("reach-v3", "drawer-close-v3"), episodes=2,
+                        image_size=SIZE, workers=0)  # fmt: skip
+    # An interrupted run left one finished episode behind: it must be reused, not recollected.
+    collect_mod._collect_one((cfg, "reach-v3", 0, str(tmp_path / "mw.parts")))
+    calls = []
+    real = collect_mod.run_expert
+    monkeypatch.setattr(collect_mod, "run_expert", lambda env, e: calls.append((env.task, e)) or real(env, e))
+    root = collect(cfg, progress=False)
+    assert ("reach-v3", 0) not in calls and len(calls) == 3
+    ds = LeRobotDataset(root)
+    assert [e.task for e in ds.episodes] == ["reach the goal position"] * 2 + ["close the drawer"] * 2
+    assert ds.camera_keys == ["observation.images.corner2", "observation.images.gripperPOV"]
+    assert ds.image("observation.images.corner2", 3).shape == (SIZE, SIZE, 3)
+    assert ds.column("action").shape == (len(ds), 4) and ds.column("observation.state").shape == (len(ds), 4)
+    # Same as a direct expert rollout of episode 1 (deterministic, and the video decodes to what was rendered).
+    env = mw.MetaWorldEnv("reach-v3", "train", image_size=SIZE)
+    frames = real(env, 1)
+    ep = ds.episodes[1]
+    np.testing.assert_allclose(ds.column("action")[ep.start : ep.start + ep.length], frames["action"], atol=1e-6)
+    decoded = ds.image("observation.images.gripperPOV", ep.start + 4).astype(float)
+    assert np.abs(decoded - frames["observation.images.gripperPOV"][4]).mean() < 6  # lossy video, crf 18
+    assert not (tmp_path / "mw.parts").exists()
+    with pytest.raises(FileExistsError):
+        collect(cfg, progress=False)
+
+
+def _changes(frame_a: dict, frame_b: dict) -> set[str]:
+    """Keys that differ; successive Meta-World resets may differ by a stray grey level in a pixel or two."""
+    changed = set()
+    for k in frame_a:
+        a, b = frame_a[k], frame_b[k]
+        if isinstance(a, str):
+            same = a == b
+        else:
+            same = np.abs(a.astype(np.float64) - b).max() <= (8 if a.dtype == np.uint8 else 1e-6)
+        if not same:
+            changed.add(k)
+    return changed
+
+
+CORNER, WRIST, STATE = "observation.images.corner2", "observation.images.gripperPOV", "observation.state"
+EXPECTED = {
+    "camera": {CORNER},
+    "robot": {CORNER, WRIST, STATE},
+    "language": {"prompt"},
+    "light": {CORNER, WRIST},
+    "background": {CORNER, WRIST},
+    "noise": {CORNER, WRIST},
+    "layout": {CORNER, WRIST},
+}
+
+
+@pytest.mark.parametrize("dim", DIMENSIONS)
+def test_each_perturbation_changes_only_what_it_names(dim):
+    clean = mw.MetaWorldEnv("push-v3", "eval", image_size=SIZE)
+    base = clean.reset(3)
+    perturbed = mw.MetaWorldEnv("push-v3", "eval", image_size=SIZE, perturbation=Perturbation(dim, 2, seed=7))
+    assert _changes(base, perturbed.reset(3)) == EXPECTED[dim]
+    # Deterministic, and undone on the next reset of an unperturbed env state.
+    again = mw.MetaWorldEnv("push-v3", "eval", image_size=SIZE, perturbation=Perturbation(dim, 2, seed=7))
+    assert _changes(perturbed.reset(3), again.reset(3)) == set()
+    perturbed.perturbation = None
+    assert _changes(base, perturbed.reset(3)) == set()
+
+
+def test_perturbation_specs_are_checked():
+    assert str(Perturbation.parse("camera:3")) == "camera:3"
+    assert Perturbation.parse("light").level == 2
+    with pytest.raises(ValueError, match="choose one of"):
+        Perturbation.parse("gravity:1")
+    with pytest.raises(ValueError, match="level"):
+        Perturbation.parse("camera:9")
