@@ -163,6 +163,25 @@ def robustness(
     print(robustness_table({policy: run_robustness(policy, cfg, folder, level)}))
 
 
+def quickstart(args: list[str]) -> None:
+    """acot quickstart [--overrides]: the main job on the embedded default (Meta-World, 2 cores, no downloads):
+    collect demonstrations, train tiny pi0.5 and tiny ACoT on the same data and budget, evaluate both, and
+    write a report folder. Resumable: rerun the same command after an interruption."""
+    from acot.experiments import QuickstartConfig
+    from acot.experiments import quickstart as run_quickstart
+
+    run_quickstart(tyro.cli(QuickstartConfig, args=args, prog="acot quickstart"))
+
+
+def ablate(args: list[str]) -> None:
+    """acot ablate [--tables modules iar reference matched robustness] [--seeds 0 1 2] [--budget.steps N]: the
+    paper's ablation tables on Meta-World with means and 95% CIs over seeds. Resumable cell by cell."""
+    from acot.experiments import AblateConfig
+    from acot.experiments import ablate as run_ablate
+
+    run_ablate(tyro.cli(AblateConfig, args=args, prog="acot ablate"))
+
+
 COMMANDS: dict[str, Callable[..., None]] = {
     "params": params,
     "presets": presets,
@@ -172,7 +191,7 @@ COMMANDS: dict[str, Callable[..., None]] = {
     "eval": evaluate,
     "robustness": robustness,
 }
-RAW: dict[str, Callable[[list[str]], None]] = {"train": train}
+RAW: dict[str, Callable[[list[str]], None]] = {"train": train, "quickstart": quickstart, "ablate": ablate}
 BENCH: dict[str, Callable[..., None]] = {"latency": bench_latency}
 
 

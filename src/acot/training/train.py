@@ -35,6 +35,8 @@ class TrainConfig:
     model: str = "acot"  # a model preset (acot presets)
     size: SizeName = "tiny"
     head_horizon: int = 0  # 0 = the model preset's (10); the real-robot presets use 30 (absolute joints)
+    ref_horizon: int = 0  # 0 = the preset's EAR reference horizon (15); the paper's Table "reference ablation"
+    ref_shift: int = 0  # 0 = the preset's EAR reference shift (2)
     data: DataConfig = field(default_factory=DataConfig)
     norm_stats: str = ""  # "" = <dataset>/meta/acot_norm_stats.json (written by `acot stats`)
     out_dir: str = "runs/acot"
@@ -72,6 +74,9 @@ class TrainConfig:
         cfg = make_config(self.model, self.size)
         if self.head_horizon:
             cfg = dataclasses.replace(cfg, head=dataclasses.replace(cfg.head, horizon=self.head_horizon))
+        ref = {k: v for k, v in (("horizon", self.ref_horizon), ("shift", self.ref_shift)) if v}
+        if ref:
+            cfg = dataclasses.replace(cfg, reference=dataclasses.replace(cfg.reference, **ref))
         return dataclasses.replace(cfg, freeze_llm=self.freeze_llm or cfg.freeze_llm)
 
 

@@ -1,0 +1,282 @@
+"""The main job and the paper's ablations, on the default Meta-World benchmark.
+
+    quickstart: collect demonstrations -> stats -> train tiny pi0.5 and tiny ACoT on the same data and budget ->
+                evaluate both -> report folder (table, training curves, rollout videos, reference plots)
+    ablate:     the structure of the paper's ablation tables, several seeds, means with 95% CIs
+
+Everything is resumable: each stage leaves its result on disk (dataset, checkpoints, results.json) and a rerun
+reads finished results back instead of recomputing them, and resumes an interrupted training run.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from acot.eval.report import success_table
+from acot.eval.rollout import EvalConfig, evaluate
+from acot.eval.stats import mean_interval
+from acot.sim import metaworld as mw
+
+
+@dataclass(frozen=True)
+class Budget:
+    """What every model of a comparison gets: the same data, steps, batch, schedule and evaluation."""
+
+    steps: int = 2000
+    batch_size: int = 32
+    peak_lr: float = 5e-4
+    warmup_steps: int = 100
+    eval_episodes: int = 10  # per task
+    replan: int = 5
+    max_steps: int = 200
+    workers: int = 2
+    videos: int = 1
+
+
+@dataclass(frozen=True)
+class Cell:
+    """One trained-and-evaluated model: a preset (plus reference overrides) and a seed."""
+
+    name: str
+    model: str
+    seed: int = 0
+    ref_horizon: int = 0
+    ref_shift: int = 0
+
+    @property
+    def folder(self) -> str:
+        return f"{self.name}_seed{self.seed}"
+
+
+def ensure_dataset(root: Path, tasks: tuple[str, ...], episodes: int, workers: int, progress: bool) -> Path:
+    """Collect (resumable) and compute statistics unless already there."""
+    from acot.config import make_config
+    from acot.data.dataset import DataConfig, compute_stats, default_stats_path
+    from acot.sim.collect import CollectConfig, collect
+
+    if not (root / "meta" / "info.json").is_file():
+        collect(CollectConfig(out=str(root), tasks=tasks, episodes=episodes, workers=workers), progress=progress)
+    if not default_stats_path(root).is_file():
+        compute_stats(DataConfig(root=str(root)), make_config("acot", "tiny")).save(default_stats_path(root))
+    return root
+
+
+def train_cell(cell: Cell, data: Path, out: Path, budget: Budget, progress: bool) -> Path:
+    """Train (or resume, or skip when finished) -> the final checkpoint."""
+    from acot.data.dataset import DataConfig
+    from acot.training.checkpoint import latest_checkpoint
+    from acot.training.train import TRAIN_PRESETS, train
+
+    run = out / "train"
+    last = latest_checkpoint(run)
+    if last is not None and last.name == f"step_{budget.steps:06d}":
+        return last
+    cfg = dataclasses.replace(
+        TRAIN_PRESETS["tiny"],
+        model=cell.model,
+        ref_horizon=cell.ref_horizon,
+        ref_shift=cell.ref_shift,
+        data=DataConfig(root=str(data)),
+        out_dir=str(run),
+        steps=budget.steps,
+        decay_steps=budget.steps,
+        batch_size=budget.batch_size,
+        peak_lr=budget.peak_lr,
+        warmup_steps=min(budget.warmup_steps, budget.steps // 2),
+        save_every=max(1, budget.steps // 4),
+        log_every=max(1, min(20, budget.steps // 10)),
+        seed=cell.seed,
+        resume=last is not None,
+    )
+    return Path(train(cfg, progress=progress)["checkpoint"])
+
+
+def eval_config(tasks: tuple[str, ...], budget: Budget, seed: int, perturb: str = "") -> EvalConfig:
+    return EvalConfig(tasks=tasks, episodes=budget.eval_episodes, replan=budget.replan, max_steps=budget.max_steps,
+                      workers=budget.workers, perturb=perturb, seed=seed, videos=budget.videos)  # fmt: skip
+
+
+def eval_cell(ckpt: Path, out: Path, tasks: tuple[str, ...], budget: Budget, seed: int, progress: bool) -> dict:
+    done = out / "eval" / "results.json"
+    if done.is_file():
+        return json.loads(done.read_text())["summary"]
+    return evaluate(str(ckpt), eval_config(tasks, budget, seed), out / "eval", progress=progress)["summary"]
+
+
+def run_cell(cell: Cell, data: Path, root: Path, tasks: tuple[str, ...], budget: Budget, progress: bool) -> dict:
+    out = root / cell.folder
+    start = time.perf_counter()
+    ckpt = train_cell(cell, data, out, budget, progress)
+    trained = time.perf_counter()
+    summary = eval_cell(ckpt, out, tasks, budget, cell.seed, progress)
+    timing = {"train_s": trained - start, "eval_s": time.perf_counter() - trained}
+    return {"cell": dataclasses.asdict(cell), "checkpoint": str(ckpt), "summary": summary, "timing": timing}
+
+
+# ------------------------------------------------------------------------------------------------ quickstart
+@dataclass(frozen=True)
+class QuickstartConfig:
+    out: str = "runs/quickstart"
+    tasks: tuple[str, ...] = mw.DEFAULT_TASKS
+    demos: int = 25  # scripted demonstrations per task
+    models: tuple[str, ...] = ("pi05", "acot")  # the baseline first
+    budget: Budget = Budget()
+    seed: int = 0
+
+
+def plot_curves(runs: dict[str, Path], path: Path) -> None:
+    """Training loss against step for every run (and the EAR's reference loss where there is one)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for name, metrics in runs.items():
+        rows = [json.loads(line) for line in metrics.read_text().splitlines() if line.strip()]
+        steps = [r["step"] for r in rows]
+        ax.plot(steps, [r["loss_head"] for r in rows], label=f"{name}: head loss")
+        if any(r["loss_ref"] for r in rows):
+            ax.plot(steps, [r["loss_ref"] for r in rows], ls="--", label=f"{name}: EAR reference loss")
+    ax.set_xlabel("step")
+    ax.set_ylabel("flow-matching loss")
+    ax.set_yscale("log")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def comparison_table(results: dict[str, dict], tasks: tuple[str, ...]) -> str:
+    """One row per model: success per task and overall (rate and Wilson 95% CI), latency."""
+    head = ["model", *tasks, "overall", "latency (median)"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for name, r in results.items():
+        s = r["summary"]
+        cells = []
+        for block in [*(s["tasks"][t] for t in tasks), s["overall"]]:
+            lo, hi = block["ci95"]
+            cells.append(f"{100 * block['success_rate']:.0f}% [{100 * lo:.0f}-{100 * hi:.0f}]")
+        lines.append(f"| {name} | " + " | ".join(cells) + f" | {s['overall']['latency_ms_median']:.1f} ms |")
+    return "\n".join(lines) + "\n"
+
+
+def quickstart(cfg: QuickstartConfig, progress: bool = True) -> dict:
+    root = Path(cfg.out)
+    root.mkdir(parents=True, exist_ok=True)
+    timing, start = {}, time.perf_counter()
+    data = ensure_dataset(root / "data", cfg.tasks, cfg.demos, cfg.budget.workers, progress)
+    timing["collect_s"] = time.perf_counter() - start
+    results = {}
+    for model in cfg.models:
+        results[model] = run_cell(Cell(model, model, cfg.seed), data, root, cfg.tasks, cfg.budget, progress)
+        print(success_table(results[model]["summary"], title=model))
+    curves = root / "training_curves.png"
+    plot_curves({m: root / Cell(m, m, cfg.seed).folder / "train" / "metrics.jsonl" for m in cfg.models}, curves)
+    timing["total_s"] = time.perf_counter() - start
+    table = comparison_table(results, cfg.tasks)
+    lines = [
+        "# Quickstart: tiny pi0.5 vs tiny ACoT-VLA on Meta-World", "",
+        f"Tasks {', '.join(cfg.tasks)}; {cfg.demos} scripted demonstrations per task; each model trained "
+        f"{cfg.budget.steps} steps at batch {cfg.budget.batch_size} from scratch on the same data; "
+        f"{cfg.budget.eval_episodes} evaluation episodes per task on configurations unseen in training, "
+        f"replanning every {cfg.budget.replan} steps. Success rates with Wilson 95% intervals.", "",
+        table, "![training curves](training_curves.png)", "",
+        "| stage | wall-clock |", "|---|---|", f"| collect + stats | {timing['collect_s']:.0f} s |",
+        *(f"| {m}: train / eval | {r['timing']['train_s']:.0f} s / {r['timing']['eval_s']:.0f} s |"
+          for m, r in results.items()),
+        f"| total | {timing['total_s']:.0f} s |", "",
+        *(f"- {m}: [evaluation report]({Cell(m, m, cfg.seed).folder}/eval/report.md)" for m in cfg.models),
+    ]  # fmt: skip
+    (root / "report.md").write_text("\n".join(lines) + "\n")
+    (root / "results.json").write_text(json.dumps({"results": results, "timing": timing}, indent=2))
+    print(table)
+    print(f"report: {root / 'report.md'} ({timing['total_s'] / 60:.1f} min)")
+    return {"results": results, "timing": timing, "table": table}
+
+
+# ------------------------------------------------------------------------------------------------ ablations
+# The paper's tables at small scale; every table's first row is the pi0.5 baseline.
+REFERENCE_SETTINGS = ((1, 10), (2, 5), (1, 30), (2, 15), (2, 30), (3, 30))  # (shift, horizon), Table "ref. ablation"
+TABLES: dict[str, list[Cell]] = {
+    "modules": [Cell("baseline", "pi05"), Cell("+EAR", "acot_ear"), Cell("+IAR", "acot_iar"),
+                Cell("+EAR+IAR", "acot")],
+    "iar": [Cell("baseline", "pi05"), Cell("query", "acot_iar_query"),
+            Cell("attention pooling", "acot_iar_attention_pooling"), Cell("downsample", "acot_iar")],
+    "reference": [Cell("baseline", "pi05"),
+                  *(Cell(f"+EAR s={s} H={h}", "acot_ear", ref_shift=s, ref_horizon=h) for s, h in REFERENCE_SETTINGS)],
+    "matched": [Cell("baseline", "pi05"), Cell("600M head", "pi05_head600m"),
+                Cell("600M head, 20 steps", "pi05_head600m_20steps"), Cell("EAR 5+5 steps", "acot_ear_5steps"),
+                Cell("+EAR+IAR", "acot")],
+}  # fmt: skip
+
+
+@dataclass(frozen=True)
+class AblateConfig:
+    out: str = "runs/ablate"
+    tables: tuple[str, ...] = ("modules", "iar", "reference", "matched", "robustness")
+    seeds: tuple[int, ...] = (0, 1, 2)
+    tasks: tuple[str, ...] = mw.DEFAULT_TASKS
+    demos: int = 25
+    budget: Budget = Budget()
+    robustness_level: int = 2
+
+    def __post_init__(self) -> None:
+        unknown = sorted(set(self.tables) - {*TABLES, "robustness"})
+        if unknown:
+            raise ValueError(f"unknown ablation tables {unknown}; choose from {[*TABLES, 'robustness']}")
+        if not self.seeds:
+            raise ValueError("at least one seed")
+
+
+def seed_table(rows: dict[str, list[dict]], tasks: tuple[str, ...]) -> str:
+    """rows: name -> per-seed summaries. Mean success over seeds with a 95% interval, per task and overall."""
+    head = ["", *tasks, "overall", "seeds"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for name, summaries in rows.items():
+        cells = []
+        for key in [*tasks, None]:
+            rates = [s["overall"] if key is None else s["tasks"][key] for s in summaries]
+            m, lo, hi = mean_interval([r["success_rate"] for r in rates])
+            cells.append(f"{100 * m:.1f} [{100 * lo:.1f}, {100 * hi:.1f}]" if len(rates) > 1 else f"{100 * m:.1f}")
+        lines.append(f"| {name} | " + " | ".join(cells) + f" | {len(summaries)} |")
+    return "\n".join(lines) + "\n"
+
+
+def ablate(cfg: AblateConfig, progress: bool = True) -> dict[str, str]:
+    from acot.eval.robustness import COLUMNS, robustness, robustness_table
+
+    root = Path(cfg.out)
+    data = ensure_dataset(root / "data", cfg.tasks, cfg.demos, cfg.budget.workers, progress)
+    cells_dir = root / "cells"
+    tables: dict[str, str] = {}
+    for table in cfg.tables:
+        if table == "robustness":
+            continue
+        rows = {}
+        for cell in TABLES[table]:
+            runs = [run_cell(dataclasses.replace(cell, seed=s), data, cells_dir, cfg.tasks, cfg.budget, progress)
+                    for s in cfg.seeds]  # fmt: skip
+            rows[cell.name] = [r["summary"] for r in runs]
+        tables[table] = seed_table(rows, cfg.tasks)
+        print(f"## {table}\n\n{tables[table]}")
+    if "robustness" in cfg.tables:
+        rows = {}
+        for cell in (Cell("baseline", "pi05"), Cell("+EAR+IAR", "acot")):
+            per_seed = []
+            for s in cfg.seeds:
+                c = dataclasses.replace(cell, seed=s)
+                ckpt = train_cell(c, data, cells_dir / c.folder, cfg.budget, progress)
+                ev = dataclasses.replace(eval_config(cfg.tasks, cfg.budget, s), videos=0)
+                per_seed.append(robustness(str(ckpt), ev, cells_dir / c.folder / "robustness", cfg.robustness_level,
+                                           progress))  # fmt: skip
+            rows[cell.name] = {k: mean_interval([r[k] for r in per_seed])[0] for k in ["clean", *COLUMNS]}
+        tables["robustness"] = robustness_table(rows)
+        print(f"## robustness (level {cfg.robustness_level})\n\n{tables['robustness']}")
+    md = "\n".join(f"## {name}\n\n{t}" for name, t in tables.items())
+    (root / "ablations.md").write_text(f"# Ablations (seeds {list(cfg.seeds)}, {cfg.budget.steps} steps)\n\n{md}")
+    return tables

@@ -1,0 +1,59 @@
+"""A shortened quickstart pipeline end to end: every artifact of the report exists and is well-formed."""
+
+import json
+
+import av
+import pytest
+
+from acot.experiments import AblateConfig, Budget, QuickstartConfig, ablate, quickstart
+
+
+@pytest.fixture(scope="module")
+def short_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("qs")
+    budget = Budget(steps=4, batch_size=4, warmup_steps=1, eval_episodes=1, max_steps=12, workers=1, videos=1)
+    cfg = QuickstartConfig(out=str(out), tasks=("reach-v3", "drawer-close-v3"), demos=1, budget=budget)
+    return cfg, quickstart(cfg, progress=False)
+
+
+def test_quickstart_writes_every_artifact(short_run):
+    cfg, result = short_run
+    root = __import__("pathlib").Path(cfg.out)
+    report = (root / "report.md").read_text()
+    for model in cfg.models:
+        assert f"| {model} |" in report
+        run = root / f"{model}_seed0"
+        assert (run / "train/step_000004/ema.safetensors").is_file()
+        assert (run / "train/tensorboard").is_dir()
+        ev = json.loads((run / "eval/results.json").read_text())
+        assert ev["summary"]["overall"]["episodes"] == 2 and len(ev["episodes"]) == 2
+        for task in cfg.tasks:
+            with av.open(str(run / f"eval/videos/{task}_ep000.mp4")) as video:
+                assert sum(1 for _ in video.decode(video=0)) >= 2
+            assert (run / f"eval/plots/{task}_ep000.png").read_bytes()[:4] == b"\x89PNG"
+        assert "| **overall** |" in (run / "eval/report.md").read_text()
+    assert (root / "training_curves.png").read_bytes()[:4] == b"\x89PNG"
+    saved = json.loads((root / "results.json").read_text())
+    assert set(saved["results"]) == set(cfg.models) and saved["timing"]["total_s"] > 0
+    assert (root / "data/meta/acot_norm_stats.json").is_file()
+
+
+def test_quickstart_resumes_without_recomputing(short_run):
+    cfg, first = short_run
+    again = quickstart(cfg, progress=False)
+    assert again["table"] == first["table"]
+    for model in cfg.models:
+        assert again["results"][model]["timing"]["train_s"] < 5  # finished cells are read back
+
+
+def test_ablate_reuses_cells_and_prints_tables(short_run, tmp_path):
+    cfg, _ = short_run
+    abl = AblateConfig(out=str(tmp_path / "abl"), tables=("modules",), seeds=(0, 1), tasks=cfg.tasks[:1], demos=1,
+                       budget=cfg.budget)  # fmt: skip
+    tables = ablate(abl, progress=False)
+    rows = tables["modules"].splitlines()
+    assert [r.split("|")[1].strip() for r in rows[2:]] == ["baseline", "+EAR", "+IAR", "+EAR+IAR"]
+    assert all(r.split("|")[-2].strip() == "2" for r in rows[2:])  # two seeds per row
+    assert (tmp_path / "abl/ablations.md").is_file()
+    with pytest.raises(ValueError, match="unknown ablation"):
+        AblateConfig(tables=("nope",))
