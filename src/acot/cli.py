@@ -163,6 +163,26 @@ def robustness(
     print(robustness_table({policy: run_robustness(policy, cfg, folder, level)}))
 
 
+def serve(
+    checkpoint: tyro.conf.Positional[str],
+    host: str = "0.0.0.0",
+    port: int = 8000,
+    api_key: str = "",
+    repack: dict[str, str] | None = None,
+    device: str = "cpu",
+    weights: Literal["ema", "model"] = "ema",
+    max_frame_mb: float = 16.0,
+) -> None:
+    """Serve CHECKPOINT over openpi's websocket + msgpack protocol (EMA weights, training's transforms).
+    --repack IN_KEY FRAME_KEY ... renames client keys, e.g. openpi's LIBERO client:
+    --repack observation/image observation.images.agentview observation/state observation.state"""
+    from acot.policy import CheckpointPolicy
+    from acot.serving.server import ServeConfig, run_server
+
+    cfg = ServeConfig(host=host, port=port, api_key=api_key, repack=repack or {}, max_frame_mb=max_frame_mb)
+    run_server(CheckpointPolicy(checkpoint, weights=weights, device=device), cfg)
+
+
 def quickstart(args: list[str]) -> None:
     """acot quickstart [--overrides]: the main job on the embedded default (Meta-World, 2 cores, no downloads):
     collect demonstrations, train tiny pi0.5 and tiny ACoT on the same data and budget, evaluate both, and
@@ -190,6 +210,7 @@ COMMANDS: dict[str, Callable[..., None]] = {
     "collect": collect,
     "eval": evaluate,
     "robustness": robustness,
+    "serve": serve,
 }
 RAW: dict[str, Callable[[list[str]], None]] = {"train": train, "quickstart": quickstart, "ablate": ablate}
 BENCH: dict[str, Callable[..., None]] = {"latency": bench_latency}

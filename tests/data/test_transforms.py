@@ -70,3 +70,24 @@ def test_prompt_and_tokens():
     assert mask.sum() == 3 and (ids[3:] == 0).all()
     with pytest.raises(ValueError, match="vocab size"):
         tokenize(ByteTokenizer(), "hi", 8, 100)
+
+
+def test_local_tokenizer_json_is_used_for_prompts(tmp_path):
+    """A tokenizer.json in a local folder (the PaliGemma layout) drives the prompt ids, with <bos> first."""
+    from tokenizers import Tokenizer, models, pre_tokenizers
+
+    from acot.data.pipeline import make_tokenizer
+
+    vocab = {"<pad>": 0, "<eos>": 1, "<bos>": 2, "<unk>": 3, "pick": 4, "the": 5, "cube": 6, "\n": 7}
+    tok = Tokenizer(models.WordLevel(vocab, unk_token="<unk>"))
+    tok.pre_tokenizer = pre_tokenizers.WhitespaceSplit()
+    tok.add_special_tokens(["<bos>", "<eos>", "<pad>"])
+    tok.save(str(tmp_path / "tokenizer.json"))
+    hf = make_tokenizer(str(tmp_path))
+    assert hf.vocab_size == len(vocab)
+    ids, mask = tokenize(hf, make_prompt("Pick the cube", None), max_len=8, vocab_size=len(vocab))
+    assert ids.tolist()[:4] == [2, 4, 5, 6] and mask.sum() >= 4
+    with pytest.raises(ValueError, match="vocab size"):
+        tokenize(hf, "pick", max_len=8, vocab_size=4)
+    with pytest.raises(FileNotFoundError, match="tokenizer.json"):
+        make_tokenizer(str(tmp_path / "missing"))

@@ -1,0 +1,1 @@
+"""Serving: openpi's websocket + msgpack policy protocol (server, client) for ACoT checkpoints."""
