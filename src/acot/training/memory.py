@@ -16,8 +16,10 @@ def enable_gradient_checkpointing(policy: ACoTPolicy) -> int:
     """Recompute each transformer layer's activations in the backward pass (the VLM prefix layers, the SigLIP
     encoder, every layer of the EAR and head experts). -> the number of expert layers wrapped."""
     vision = policy.backbone.paligemma.vision_tower
-    enable = getattr(vision, "activation_checkpointing_enable", None) or vision.gradient_checkpointing_enable
-    enable(gradient_checkpointing_kwargs={"use_reentrant": False})
+    if hasattr(vision, "activation_checkpointing_enable"):  # transformers >= 5.x; the old name is deprecated
+        vision.activation_checkpointing_enable(activation_checkpointing_kwargs={"use_reentrant": False})
+    else:
+        vision.gradient_checkpointing_enable(gradient_checkpointing_kwargs={"use_reentrant": False})
     layers = [*policy.backbone.language_model.layers, *(m for m in policy.modules() if isinstance(m, ExpertLayer))]
     for layer in layers:
         # An instance attribute shadows the class's forward; nn.Module.__call__ then runs the checkpoint.
