@@ -98,3 +98,21 @@ def test_normalizer_json_keeps_its_settings(checkpoint):
     assert norm.meta["delta_mask"] == list(DELTA)
     again = Normalizer.from_json(norm.to_json())
     assert again.meta == norm.meta
+
+
+def test_export_is_a_self_contained_policy(checkpoint, tmp_path):
+    from acot.training.export import export_policy
+
+    root, ckpt = checkpoint
+    out = export_policy(ckpt.parent, tmp_path / "policy")  # a run folder: its latest checkpoint
+    assert sorted(p.name for p in out.iterdir()) == ["config.json", "model.safetensors", "norm_stats.json"]
+    ds = ACoTDataset(DataConfig(root=str(root), delta_mask=DELTA), CheckpointPolicy(ckpt).cfg,
+                     CheckpointPolicy(ckpt).normalizer, train=False)  # fmt: skip
+    frame = ds.frame(2)
+    np.testing.assert_array_equal(CheckpointPolicy(out, seed=3).infer(frame)["actions"],
+                                  CheckpointPolicy(ckpt, seed=3).infer(frame)["actions"])  # fmt: skip
+    with pytest.raises(FileExistsError):
+        export_policy(ckpt, out)
+    (out / "norm_stats.json").unlink()
+    with pytest.raises(CheckpointError, match="norm_stats.json"):
+        CheckpointPolicy(out)

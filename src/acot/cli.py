@@ -183,6 +183,24 @@ def serve(
     run_server(CheckpointPolicy(checkpoint, weights=weights, device=device), cfg)
 
 
+def export(checkpoint: tyro.conf.Positional[str], out: tyro.conf.Positional[str],
+           weights: Literal["ema", "model"] = "ema") -> None:  # fmt: skip
+    """Write CHECKPOINT (a step folder, or a run folder: its latest) as a self-contained policy folder OUT:
+    config, EMA weights as safetensors, norm stats and tokenizer. Serve or evaluate OUT like a checkpoint."""
+    from acot.training.export import export_policy
+
+    print(f"wrote {export_policy(checkpoint, out, weights)}")
+
+
+def load_report(model: str, source: tyro.conf.Positional[str], size: Literal["paper", "tiny"] = "tiny") -> None:
+    """Dry run of --init-from: build MODEL at SIZE, load SOURCE, print what loaded, started fresh, or failed."""
+    from acot.config import make_config
+    from acot.models import ACoTPolicy
+    from acot.models.weights import load_pretrained
+
+    print(load_pretrained(ACoTPolicy(make_config(model, size)), source, strict=False).summary())
+
+
 def quickstart(args: list[str]) -> None:
     """acot quickstart [--overrides]: the main job on the embedded default (Meta-World, 2 cores, no downloads):
     collect demonstrations, train tiny pi0.5 and tiny ACoT on the same data and budget, evaluate both, and
@@ -211,6 +229,8 @@ COMMANDS: dict[str, Callable[..., None]] = {
     "eval": evaluate,
     "robustness": robustness,
     "serve": serve,
+    "export": export,
+    "load-report": load_report,
 }
 RAW: dict[str, Callable[[list[str]], None]] = {"train": train, "quickstart": quickstart, "ablate": ablate}
 BENCH: dict[str, Callable[..., None]] = {"latency": bench_latency}

@@ -17,13 +17,14 @@ from typing import Protocol
 
 import numpy as np
 import torch
+from safetensors.torch import load_file
 
 from acot.config import ModelConfig
 from acot.data.dataset import collate_observations
 from acot.data.pipeline import InputTransform, OutputTransform
 from acot.data.transforms import Normalizer
 from acot.models import ACoTPolicy
-from acot.training.checkpoint import CheckpointError, check_checkpoint, load_weights
+from acot.training.checkpoint import CheckpointError, check_checkpoint, check_state_fits
 
 
 class Policy(Protocol):
@@ -32,9 +33,24 @@ class Policy(Protocol):
     def infer(self, frame: dict) -> dict: ...
 
 
+def weights_file(path: str | Path, which: str = "ema") -> Path:
+    """A training checkpoint's `which` weights, or an exported policy's model.safetensors (see `acot export`)."""
+    path = Path(path)
+    if (path / "train_state.json").is_file():
+        return check_checkpoint(path) / f"{which}.safetensors"
+    if not path.is_dir():
+        raise CheckpointError(f"{path}: checkpoint folder not found")
+    missing = [f for f in ("model.safetensors", "config.json", "norm_stats.json") if not (path / f).is_file()]
+    if missing:
+        raise CheckpointError(f"{path}: neither a training checkpoint nor an exported policy (missing {missing})")
+    return path / "model.safetensors"
+
+
 def load_checkpoint_parts(path: str | Path) -> tuple[ModelConfig, dict, Normalizer, dict]:
-    """-> (model config, inputs spec, normalizer, whole config.json) of a checkpoint, errors naming the file."""
-    path = check_checkpoint(path)
+    """-> (model config, inputs spec, normalizer, whole config.json) of a checkpoint or exported policy, with
+    errors naming the file."""
+    weights_file(path)
+    path = Path(path)
     try:
         config = json.loads((path / "config.json").read_text())
         model_cfg = ModelConfig.from_dict(config["model"])
@@ -64,9 +80,14 @@ class CheckpointPolicy:
         self.cfg, self.spec, self.normalizer, config = load_checkpoint_parts(checkpoint)
         self.device = torch.device(device)
         self.model = ACoTPolicy(self.cfg)
-        load_weights(checkpoint, self.model, weights)
+        file = weights_file(checkpoint, weights)
+        tensors = load_file(file)
+        check_state_fits(self.model.state_dict(), tensors, str(file))
+        self.model.load_state_dict(tensors)
         self.model.to(self.device).eval()
         s = self.spec
+        if s["tokenizer"] and (self.path / "tokenizer.json").is_file():  # an export carries its tokenizer
+            s = {**s, "tokenizer": str(self.path)}
         self.inputs = InputTransform(self.cfg, self.normalizer, s["cameras"], s["state_key"], s["use_state"],
                                      s["tokenizer"])  # fmt: skip
         self.outputs = OutputTransform(self.normalizer, s["action_key"], tuple(s["delta_mask"]))

@@ -258,3 +258,24 @@ def test_metrics_reach_tensorboard(dataset, tmp_path):
     assert [e.step for e in events.Scalars("train/loss")] == [5, 10]
     rows = [json.loads(line) for line in (tmp_path / "run/metrics.jsonl").read_text().splitlines()]
     assert [e.value for e in events.Scalars("train/loss")] == pytest.approx([r["loss"] for r in rows])
+
+
+def test_init_from_a_pi05_checkpoint_writes_a_report(dataset, tmp_path):
+    from safetensors.torch import save_file
+
+    source = ACoTPolicy(make_config("pi05", "tiny"))
+    tensors = {}
+    for k, v in source.state_dict().items():  # openpi's PyTorch names
+        if k.startswith("backbone.paligemma."):
+            k = "paligemma_with_expert.paligemma.model." + k.removeprefix("backbone.paligemma.")
+        elif k.startswith("head.expert."):
+            k = "paligemma_with_expert.gemma_expert.model." + k.removeprefix("head.expert.")
+        else:
+            k = k.removeprefix("head.")
+        tensors[k] = v.contiguous()
+    (tmp_path / "pi05").mkdir()
+    save_file(tensors, tmp_path / "pi05/model.safetensors")
+    train(config(dataset, tmp_path / "run", steps=2, save_every=2, init_from=str(tmp_path / "pi05")), progress=False)
+    report = json.loads((tmp_path / "run/init_report.json").read_text())
+    assert report["layout"] == "openpi_pytorch" and not report["missing"]
+    assert report["copied"]["ear.denoiser.action_in_proj.weight"] == "head.action_in_proj.weight"

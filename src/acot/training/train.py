@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import json
 import math
 import os
 import time
@@ -24,6 +25,7 @@ from acot.data.dataset import ACoTDataset, DataConfig, check_stats_meta, collate
 from acot.data.transforms import Normalizer
 from acot.models import ACoTPolicy
 from acot.models.flow import sample_time
+from acot.models.weights import load_pretrained
 from acot.training.checkpoint import check_state_fits, latest_checkpoint, load_training_state, save_checkpoint
 from acot.training.distributed import Replicated, Sharded, init_distributed
 from acot.training.memory import enable_gradient_checkpointing
@@ -62,6 +64,9 @@ class TrainConfig:
     fsdp: bool = False  # FSDP2 sharding under torchrun (the paper-size model); DDP otherwise
     tensorboard: bool = True  # event files under OUT_DIR/tensorboard
     wandb: bool = False  # Weights & Biases in offline mode (needs `pip install wandb`)
+    # Pretrained start: a HF PaliGemma folder, a pi0.5 checkpoint (openpi PyTorch or LeRobot pi05 safetensors)
+    # or an acot checkpoint; the EAR and the head both start from the pi0.5 expert. Ignored when resuming.
+    init_from: str = ""
 
     def __post_init__(self) -> None:
         for name in ("steps", "batch_size", "decay_steps", "save_every", "log_every"):
@@ -184,6 +189,12 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
             raise FileNotFoundError(f"--resume: no checkpoint in {out_dir}")
     elif latest_checkpoint(out_dir) is not None:
         raise FileExistsError(f"{out_dir} already holds checkpoints: pass --resume or choose a new --out-dir")
+    if cfg.init_from and resume_from is None:
+        report = load_pretrained(policy, cfg.init_from)
+        if rank == 0:
+            out_dir.mkdir(parents=True, exist_ok=True)
+            (out_dir / "init_report.json").write_text(json.dumps(report.to_json(), indent=2))
+            print(report.summary())
     if cfg.gradient_checkpointing:
         enable_gradient_checkpointing(policy)
     layout = (Sharded(policy, device, world, mixed_bf16=device.type == "cuda") if cfg.fsdp
