@@ -59,7 +59,8 @@ class ActionTargets:
     actions_valid:   "b t" bool, False for steps past the episode end (they never enter a loss or an attention)
     reference:       "b t a" EAR chunk (H_ref steps, every `reference.shift` frames); None for models without EAR
     reference_valid: "b t" bool
-    dim_mask:        "a" or "b a" bool, True for the real action dims; None = all dims count
+    dim_mask:        "a" or "b a" bool, True for the dims that count in the loss; None = all dims (the default, as
+                     in openpi: zero-padded dims are trained toward zero, which the EAR's reference relies on)
     """
 
     actions: torch.Tensor

@@ -27,7 +27,9 @@ def test_samples_have_model_shapes_and_pad_masks(setup):
     assert targets.reference.shape == (2, 15, model.action_dim)
     assert targets.actions_valid[0].all() and targets.actions_valid[1].sum() == 2  # rows 18, 19 of a 20-frame ep
     assert targets.reference_valid[1].sum() == 1
-    assert targets.dim_mask[0].tolist() == [True] * 4 + [False] * 4
+    # Padded dims are zero targets that the loss trains (no dim mask), as in openpi.
+    assert targets.dim_mask is None
+    assert (targets.actions[..., 4:] == 0).all() and (targets.reference[..., 4:] == 0).all()
     assert (targets.actions[..., 4:] == 0).all()
     text = bytes((obs.tokens[0][obs.token_mask[0]][1:] - 2).tolist()).decode()
     assert text.startswith("Task: reach goal 0, State: ")

@@ -148,7 +148,6 @@ class ACoTDataset(torch.utils.data.Dataset):
             actions_valid=torch.from_numpy(head_valid),
             reference=torch.from_numpy(pad_to(norm.normalize(self.cfg.action_key, ref), m.action_dim)),
             reference_valid=torch.from_numpy(ref_valid),
-            dim_mask=torch.arange(m.action_dim) < self.actions.shape[-1],
         )
         return sample
 
@@ -173,7 +172,9 @@ def collate(samples: list[dict]) -> tuple[Observation, ActionTargets]:
         actions_valid=stack("actions_valid"),
         reference=stack("reference"),
         reference_valid=stack("reference_valid"),
-        dim_mask=stack("dim_mask"),
+        # No dim mask: as in openpi, the zero-padded action dims are trained toward zero. This matters for ACoT: AGP
+        # embeds the EAR reference in every dim, so at inference the padded dims must be ~0 as they were in training.
+        dim_mask=None,
     )
     return obs, targets
 
