@@ -17,7 +17,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from acot.eval.report import success_table
-from acot.eval.rollout import EvalConfig, evaluate
+from acot.eval.rollout import EvalConfig, evaluate_cached
 from acot.eval.stats import mean_interval
 from acot.sim import metaworld as mw
 
@@ -101,10 +101,7 @@ def eval_config(tasks: tuple[str, ...], budget: Budget, seed: int, perturb: str 
 
 
 def eval_cell(ckpt: Path, out: Path, tasks: tuple[str, ...], budget: Budget, seed: int, progress: bool) -> dict:
-    done = out / "eval" / "results.json"
-    if done.is_file():
-        return json.loads(done.read_text())["summary"]
-    return evaluate(str(ckpt), eval_config(tasks, budget, seed), out / "eval", progress=progress)["summary"]
+    return evaluate_cached(str(ckpt), eval_config(tasks, budget, seed), out / "eval", progress)
 
 
 def run_cell(cell: Cell, data: Path, root: Path, tasks: tuple[str, ...], budget: Budget, progress: bool) -> dict:

@@ -17,33 +17,19 @@ from typing import Protocol
 
 import numpy as np
 import torch
-from safetensors.torch import load_file
 
 from acot.config import ModelConfig
 from acot.data.dataset import collate_observations
 from acot.data.pipeline import InputTransform, OutputTransform
 from acot.data.transforms import Normalizer
 from acot.models import ACoTPolicy
-from acot.training.checkpoint import CheckpointError, check_checkpoint, check_state_fits
+from acot.training.checkpoint import CheckpointError, load_weights, weights_file
 
 
 class Policy(Protocol):
     metadata: dict
 
     def infer(self, frame: dict) -> dict: ...
-
-
-def weights_file(path: str | Path, which: str = "ema") -> Path:
-    """A training checkpoint's `which` weights, or an exported policy's model.safetensors (see `acot export`)."""
-    path = Path(path)
-    if (path / "train_state.json").is_file():
-        return check_checkpoint(path) / f"{which}.safetensors"
-    if not path.is_dir():
-        raise CheckpointError(f"{path}: checkpoint folder not found")
-    missing = [f for f in ("model.safetensors", "config.json", "norm_stats.json") if not (path / f).is_file()]
-    if missing:
-        raise CheckpointError(f"{path}: neither a training checkpoint nor an exported policy (missing {missing})")
-    return path / "model.safetensors"
 
 
 def load_checkpoint_parts(path: str | Path) -> tuple[ModelConfig, dict, Normalizer, dict]:
@@ -80,10 +66,7 @@ class CheckpointPolicy:
         self.cfg, self.spec, self.normalizer, config = load_checkpoint_parts(checkpoint)
         self.device = torch.device(device)
         self.model = ACoTPolicy(self.cfg)
-        file = weights_file(checkpoint, weights)
-        tensors = load_file(file)
-        check_state_fits(self.model.state_dict(), tensors, str(file))
-        self.model.load_state_dict(tensors)
+        load_weights(checkpoint, self.model, weights)
         self.model.to(self.device).eval()
         s = self.spec
         if s["tokenizer"] and (self.path / "tokenizer.json").is_file():  # an export carries its tokenizer

@@ -84,3 +84,24 @@ def test_evaluation_statistics_on_known_outcomes(tmp_path, monkeypatch):
         assert len(frames) == out["episodes"][0 if task == "reach-v3" else 4]["length"] + 1
         assert frames[0].width == 2 * 48
         assert (folder / f"plots/{task}_ep000.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_robustness_table_covers_seven_dimensions_and_resumes(tmp_path):
+    from acot.eval.robustness import COLUMNS, robustness, robustness_table
+
+    class Frozen:
+        metadata = {}
+
+        def infer(self, frame):
+            return {"actions": np.zeros((5, 4), np.float32)}
+
+    cfg = EvalConfig(tasks=("reach-v3",), episodes=1, max_steps=5, videos=0, image_size=32)
+    rates = robustness(Frozen(), cfg, tmp_path, level=1, progress=False)
+    assert set(rates) == {"clean", *COLUMNS} and all(r == 0.0 for r in rates.values())
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(["clean", *COLUMNS])
+    saved = json.loads((tmp_path / "camera/results.json").read_text())
+    saved["summary"]["overall"]["success_rate"] = 1.0
+    (tmp_path / "camera/results.json").write_text(json.dumps(saved))
+    assert robustness(Frozen(), cfg, tmp_path, level=1, progress=False)["camera"] == 1.0  # read back, not rerun
+    table = robustness_table({"frozen": rates})
+    assert table.splitlines()[0].split("|")[2].strip() == "Clean" and "| frozen | 0.0 |" in table

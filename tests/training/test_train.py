@@ -22,6 +22,10 @@ def dataset(tmp_path_factory):
     return root
 
 
+def DATA_ARGS(dataset) -> list[str]:  # noqa: N802 - the CLI twin of config()'s data settings
+    return ["--data.root", str(dataset), "--data.delta-mask", "True", "True", "True", "False"]
+
+
 def config(dataset, out, **kw) -> TrainConfig:
     base = TrainConfig(
         model="acot",
@@ -114,13 +118,7 @@ def test_train_cli_with_overrides(dataset, tmp_path, capsys):
         [
             "train",
             "tiny",
-            "--data.root",
-            str(dataset),
-            "--data.delta-mask",
-            "True",
-            "True",
-            "True",
-            "False",
+            *DATA_ARGS(dataset),
             "--steps",
             "3",
             "--batch-size",
@@ -159,13 +157,7 @@ def _run_torchrun(dataset, out, nproc, *extra):
         "acot.cli",
         "train",
         "tiny",
-        "--data.root",
-        str(dataset),
-        "--data.delta-mask",
-        "True",
-        "True",
-        "True",
-        "False",
+        *DATA_ARGS(dataset),
         "--steps",
         "4",
         "--batch-size",

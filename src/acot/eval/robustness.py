@@ -7,10 +7,9 @@ recomputed, so an interrupted table resumes.
 from __future__ import annotations
 
 import dataclasses
-import json
 from pathlib import Path
 
-from acot.eval.rollout import EvalConfig, evaluate
+from acot.eval.rollout import EvalConfig, evaluate_cached
 from acot.sim.perturb import DIMENSIONS
 
 COLUMNS = ("camera", "robot", "language", "light", "background", "noise", "layout")  # the paper's column order
@@ -19,19 +18,13 @@ HEADERS = {"camera": "Camera", "robot": "Robot", "language": "Language", "light"
 assert set(COLUMNS) == set(DIMENSIONS)
 
 
-def run_cell(policy, cfg: EvalConfig, out_dir: Path, name: str, progress: bool) -> dict:
-    done = out_dir / name / "results.json"
-    if done.is_file():
-        return json.loads(done.read_text())["summary"]
-    return evaluate(policy, cfg, out_dir / name, progress=progress)["summary"]
-
-
 def robustness(policy, cfg: EvalConfig, out_dir: str | Path, level: int = 2, progress: bool = True) -> dict:
     """-> {"clean": rate, dim: rate, ..., "average": mean over the seven dims}; rates in [0, 1]."""
     out_dir = Path(out_dir)
-    rates = {"clean": run_cell(policy, dataclasses.replace(cfg, perturb=""), out_dir, "clean", progress)}
+    rates = {"clean": evaluate_cached(policy, dataclasses.replace(cfg, perturb=""), out_dir / "clean", progress)}
     for dim in COLUMNS:
-        rates[dim] = run_cell(policy, dataclasses.replace(cfg, perturb=f"{dim}:{level}"), out_dir, dim, progress)
+        perturbed = dataclasses.replace(cfg, perturb=f"{dim}:{level}")
+        rates[dim] = evaluate_cached(policy, perturbed, out_dir / dim, progress)
     return {k: v["overall"]["success_rate"] for k, v in rates.items()}
 
 

@@ -8,6 +8,7 @@ worker runs it.
 
 from __future__ import annotations
 
+import json
 import multiprocessing as mp
 import time
 from dataclasses import asdict, dataclass
@@ -138,3 +139,11 @@ def evaluate(policy: Policy | str, cfg: EvalConfig, out_dir: str | Path | None =
     for r in results:
         r.pop("recording", None)
     return out
+
+
+def evaluate_cached(policy: Policy | str, cfg: EvalConfig, out_dir: Path, progress: bool = True) -> dict:
+    """The summary of OUT_DIR/results.json when an earlier run finished it; otherwise evaluate into OUT_DIR."""
+    done = Path(out_dir) / "results.json"
+    if done.is_file():
+        return json.loads(done.read_text())["summary"]
+    return evaluate(policy, cfg, out_dir, progress=progress)["summary"]

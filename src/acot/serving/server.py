@@ -43,11 +43,15 @@ class ServeConfig:
             raise ValueError("max_frame_mb must be positive")
 
 
-def check_frame(frame, keys: list[str]) -> dict:
-    """The request must be a map with every key the policy needs; arrays must be finite."""
+def as_map(frame) -> dict:
+    """The request must be a map; byte keys (from other msgpack encoders) become strings."""
     if not isinstance(frame, dict):
         raise ValueError(f"request must be a map of observation keys, got {type(frame).__name__}")
-    frame = {k.decode() if isinstance(k, bytes) else k: v for k, v in frame.items()}
+    return {k.decode() if isinstance(k, bytes) else k: v for k, v in frame.items()}
+
+
+def check_frame(frame: dict, keys: list[str]) -> dict:
+    """Every key the policy needs must be there; arrays must be finite."""
     missing = [k for k in keys if k not in frame]
     if missing:
         raise ValueError(f"request lacks {missing}; the policy needs {keys}")
@@ -81,7 +85,7 @@ class PolicyServer:
         if len(message) > self.max_bytes:
             return f"frame of {len(message)} bytes exceeds the server limit of {self.max_bytes} bytes"
         try:
-            frame = check_frame(self._repack(check_frame(unpackb(message), [])), self.policy.metadata["frame_keys"])
+            frame = check_frame(self._repack(as_map(unpackb(message))), self.policy.metadata["frame_keys"])
         except (WireError, ValueError) as exc:
             return f"bad request: {exc}"
         start = time.perf_counter()

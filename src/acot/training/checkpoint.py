@@ -134,11 +134,25 @@ def check_state_fits(own: dict[str, torch.Tensor], tensors: dict[str, torch.Tens
         )
 
 
+def weights_file(path: str | Path, which: str = "ema") -> Path:
+    """A training checkpoint's `which` weights, or an exported policy's model.safetensors (see `acot export`)."""
+    path = Path(path)
+    if (path / "train_state.json").is_file():
+        return check_checkpoint(path) / f"{which}.safetensors"
+    if not path.is_dir():
+        raise CheckpointError(f"{path}: checkpoint folder not found")
+    missing = [f for f in ("model.safetensors", "config.json", "norm_stats.json") if not (path / f).is_file()]
+    if missing:
+        raise CheckpointError(f"{path}: neither a training checkpoint nor an exported policy (missing {missing})")
+    return path / "model.safetensors"
+
+
 def load_weights(path: str | Path, model: torch.nn.Module, which: str = "ema") -> None:
-    """Load `ema` (default) or `model` weights; every tensor must be present with the right shape."""
-    path = check_checkpoint(path)
-    tensors = load_file(path / f"{which}.safetensors")
-    check_state_fits(model.state_dict(), tensors, str(path / f"{which}.safetensors"))
+    """Load `ema` (default) or `model` weights of a checkpoint (an exported folder has one set); every tensor
+    must be present with the right shape."""
+    file = weights_file(path, which)
+    tensors = load_file(file)
+    check_state_fits(model.state_dict(), tensors, str(file))
     model.load_state_dict(tensors)
 
 
