@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: quickstart demo test test-slow lint bench install
+.PHONY: quickstart demo test test-slow test-libero lint bench install
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -26,6 +26,10 @@ test: $(STAMP)
 
 test-slow: $(STAMP)
 	$(BIN)/python -m pytest -q -m slow
+
+test-libero: $(STAMP)
+	$(BIN)/pip install -q -e '.[dev,libero]'
+	$(BIN)/python -m pytest -q -m libero
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/latency.py

@@ -89,53 +89,61 @@ def train(args: list[str]) -> None:
     print(f"final loss {result['losses'][-1]:.4f}; checkpoint {result['checkpoint']}")
 
 
+Simulator = Literal["metaworld", "libero"]
+
+
 def collect(
-    out: str = "data/metaworld",
+    out: str = "",
+    sim: Simulator = "metaworld",
     tasks: tuple[str, ...] = (),
     episodes: int = 25,
-    image_size: int = 112,
+    image_size: int = 0,
     workers: int = 2,
 ) -> None:
-    """Scripted-expert Meta-World demonstrations as a LeRobot v3 dataset (resumable; default: the quickstart
-    subset reach / drawer-close / button-press-topdown; pass --tasks with MT10 names for more)."""
+    """Scripted-expert demonstrations as a LeRobot v3 dataset (resumable). Meta-World default: the quickstart
+    subset reach / drawer-close / button-press-topdown (--tasks takes MT10 names); --sim libero: the
+    libero_spatial pick-and-place tasks the scripted expert solves (needs the [libero] extra).
+    Default OUT: data/SIM; default image size: 112 (Meta-World), 224 (LIBERO)."""
     from acot.sim.collect import CollectConfig
     from acot.sim.collect import collect as run_collect
-    from acot.sim.metaworld import DEFAULT_TASKS
 
-    cfg = CollectConfig(out=out, tasks=tasks or DEFAULT_TASKS, episodes=episodes, image_size=image_size,
-                        workers=workers)  # fmt: skip
+    cfg = CollectConfig(out=out or f"data/{sim}", tasks=tasks, episodes=episodes, image_size=image_size,
+                        workers=workers, sim=sim)  # fmt: skip
     print(f"wrote {run_collect(cfg)}")
 
 
-def _eval_config(tasks, episodes, replan, max_steps, workers, perturb, seed, videos, image_size):
+def _eval_config(sim, tasks, episodes, replan, max_steps, workers, perturb, seed, videos, image_size):
     from acot.eval.rollout import EvalConfig
-    from acot.sim.metaworld import DEFAULT_TASKS
 
-    return EvalConfig(tasks=tasks or DEFAULT_TASKS, episodes=episodes, replan=replan, max_steps=max_steps,
-                      workers=workers, perturb=perturb, seed=seed, videos=videos, image_size=image_size)  # fmt: skip
+    return EvalConfig(tasks=tasks, episodes=episodes, replan=replan, max_steps=max_steps, workers=workers,
+                      perturb=perturb, seed=seed, videos=videos, image_size=image_size, sim=sim)  # fmt: skip
 
 
 def evaluate(
     policy: tyro.conf.Positional[str],
     out: str = "",
+    sim: Simulator = "metaworld",
     tasks: tuple[str, ...] = (),
     episodes: int = 10,
     replan: int = 5,
-    max_steps: int = 200,
+    max_steps: int = 0,
     workers: int = 2,
     perturb: str = "",
     seed: int = 0,
     videos: int = 1,
-    image_size: int = 112,
+    image_size: int = 0,
 ) -> None:
-    """Roll POLICY (a checkpoint folder, or ws://host:port of `acot serve`) out on Meta-World; prints success
-    per task with 95% CIs and writes OUT (default: POLICY/eval or runs/eval) with report.md, videos, plots.
+    """Roll POLICY (a checkpoint folder, or ws://host:port of `acot serve`) out; prints success per task with
+    95% CIs and writes OUT (default: POLICY/eval or runs/eval) with report.md, videos, plots.
+    --sim libero --tasks libero_spatial libero_object libero_goal libero_10 runs the paper's LIBERO suites from
+    the official initial states (--episodes 50 is the standard protocol). 0 for --max-steps / --image-size
+    means the simulator's default (Meta-World 200 steps at 112 px; LIBERO the suite's limit at 224 px).
     --perturb DIM[:LEVEL] applies one robustness dimension (camera robot language light background noise
     layout; level 1-3)."""
     from acot.eval.report import success_table
     from acot.eval.rollout import evaluate as run_eval
 
-    cfg = _eval_config(tasks, episodes, replan, max_steps, workers, perturb, seed, videos, image_size)
+    cfg = _eval_config(sim, tasks, episodes, replan, max_steps, workers, perturb, seed, videos, image_size)
     folder = out or (f"{policy.rstrip('/')}/eval" if "://" not in policy else "runs/eval")
     result = run_eval(policy, cfg, folder)
     print(success_table(result["summary"]))
@@ -145,20 +153,21 @@ def evaluate(
 def robustness(
     policy: tyro.conf.Positional[str],
     out: str = "",
+    sim: Simulator = "metaworld",
     level: int = 2,
     tasks: tuple[str, ...] = (),
     episodes: int = 10,
     replan: int = 5,
-    max_steps: int = 200,
+    max_steps: int = 0,
     workers: int = 2,
     seed: int = 0,
-    image_size: int = 112,
+    image_size: int = 0,
 ) -> None:
     """All seven perturbation dimensions at LEVEL, printed as the paper's LIBERO-Plus table (resumable)."""
     from acot.eval.robustness import robustness as run_robustness
     from acot.eval.robustness import robustness_table
 
-    cfg = _eval_config(tasks, episodes, replan, max_steps, workers, "", seed, 0, image_size)
+    cfg = _eval_config(sim, tasks, episodes, replan, max_steps, workers, "", seed, 0, image_size)
     folder = out or (f"{policy.rstrip('/')}/robustness" if "://" not in policy else "runs/robustness")
     print(robustness_table({policy: run_robustness(policy, cfg, folder, level)}))
 
@@ -174,8 +183,9 @@ def serve(
     max_frame_mb: float = 16.0,
 ) -> None:
     """Serve CHECKPOINT over openpi's websocket + msgpack protocol (EMA weights, training's transforms).
-    --repack IN_KEY FRAME_KEY ... renames client keys, e.g. openpi's LIBERO client:
-    --repack observation/image observation.images.agentview observation/state observation.state"""
+    --repack IN_KEY FRAME_KEY ... renames client keys, e.g. openpi's LIBERO client against a policy trained on
+    LeRobot-format LIBERO data: --repack observation/image observation.images.image
+    observation/wrist_image observation.images.wrist_image observation/state observation.state"""
     from acot.policy import CheckpointPolicy
     from acot.serving.server import ServeConfig, run_server
 

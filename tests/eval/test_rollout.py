@@ -54,14 +54,14 @@ def test_evaluation_statistics_on_known_outcomes(tmp_path, monkeypatch):
     from acot.sim import metaworld as mw
 
     envs = {}
-    real_env = mw.MetaWorldEnv
+    real_env = rollout.make_env
 
-    def tracked(task, *a, **k):  # the oracle needs the env's raw state, which a frame does not carry
-        env = real_env(task, *a, **k)
+    def tracked(cfg, task):  # the oracle needs the env's raw state, which a frame does not carry
+        env = real_env(cfg, task)
         envs[mw.instructions(task)[0]] = env
         return env
 
-    monkeypatch.setattr(rollout.mw, "MetaWorldEnv", tracked)
+    monkeypatch.setattr(rollout, "make_env", tracked)
     good = {0, 2, 3}
     cfg = EvalConfig(tasks=("reach-v3", "drawer-close-v3"), episodes=4, max_steps=120, videos=1, image_size=48)
     out = evaluate(OraclePolicy(envs, good), cfg, tmp_path / "report", progress=False)

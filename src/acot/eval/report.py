@@ -71,7 +71,7 @@ def write_report(out: dict, folder: Path, fps: int = 20) -> None:
         rec = r.get("recording")
         if rec is None:
             continue
-        name = f"{r['task']}_ep{r['episode']:03d}"
+        name = f"{r['task'].replace('/', '_')}_ep{r['episode']:03d}"  # LIBERO tasks are SUITE/INDEX
         encode_video(folder / "videos" / f"{name}.mp4", rec["video"], fps)
         plot_reference(rec, folder / "plots" / f"{name}.png", f"{r['task']} episode {r['episode']}: "
                        f"{'success' if r['success'] else 'failure'} in {r['length']} steps")  # fmt: skip

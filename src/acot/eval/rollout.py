@@ -19,41 +19,53 @@ from tqdm import tqdm
 
 from acot.eval.stats import summarize
 from acot.policy import ChunkBroker, Policy
-from acot.sim import metaworld as mw
+from acot.sim import registry
 from acot.sim.perturb import Perturbation
 
 
 @dataclass(frozen=True)
 class EvalConfig:
-    tasks: tuple[str, ...] = mw.DEFAULT_TASKS
+    """Empty tasks / cameras and a zero image size or step limit mean the simulator's defaults."""
+
+    tasks: tuple[str, ...] = ()  # Meta-World task names, or LIBERO SUITE or SUITE/INDEX
     episodes: int = 10  # per task; episode k uses configuration k of the evaluation split (unseen in training)
     replan: int = 5  # actions executed from each chunk before the policy is asked again
-    max_steps: int = 200  # Meta-World allows 500; its scripted experts need at most ~100 on these tasks
+    max_steps: int = 0  # 0: Meta-World 200 (its experts need at most ~100 here), LIBERO the suite's limit
     workers: int = 1
     perturb: str = ""  # DIM[:LEVEL], e.g. "camera:2"; "" = none
     seed: int = 0  # policy noise and perturbation seed
     videos: int = 1  # episodes per task saved as MP4 + reference-trajectory plot
-    image_size: int = 112
-    cameras: tuple[str, ...] = mw.CAMERAS
+    image_size: int = 0
+    cameras: tuple[str, ...] = ()
+    sim: str = "metaworld"
 
     def __post_init__(self) -> None:
-        if self.episodes <= 0 or self.replan <= 0 or self.max_steps <= 0 or self.workers <= 0:
-            raise ValueError("episodes, replan, max_steps and workers must be positive")
+        if self.episodes <= 0 or self.replan <= 0 or self.max_steps < 0 or self.workers <= 0:
+            raise ValueError("episodes, replan and workers must be positive, max_steps >= 0")
         if self.perturb:
             Perturbation.parse(self.perturb)
+        d = registry.defaults(self.sim)
+        object.__setattr__(self, "tasks", registry.expand_tasks(self.sim, tuple(self.tasks) or d.tasks))
+        object.__setattr__(self, "cameras", tuple(self.cameras) or d.cameras)
+        object.__setattr__(self, "image_size", self.image_size or d.image_size)
 
     def perturbation(self) -> Perturbation | None:
         return Perturbation.parse(self.perturb, self.seed) if self.perturb else None
 
 
-def run_episode(env: mw.MetaWorldEnv, policy: Policy, episode: int, cfg: EvalConfig, record: bool) -> dict:
+def make_env(cfg: EvalConfig, task: str):
+    return registry.make_env(cfg.sim, task, "eval", cfg.cameras, cfg.image_size, cfg.perturbation())
+
+
+def run_episode(env, policy: Policy, episode: int, cfg: EvalConfig, record: bool) -> dict:
     """One rollout; with `record`, also the camera frames, every chunk's EAR reference and the executed actions."""
     if hasattr(policy, "reset"):
         policy.reset(cfg.seed * 100_003 + episode)
     broker = ChunkBroker(policy, cfg.replan)
     frame = env.reset(episode)
     success, latency, executed, chunks, video = False, [], [], [], []
-    while env.elapsed < cfg.max_steps and not success:
+    limit = cfg.max_steps or env.step_limit
+    while env.elapsed < limit and not success:
         start = time.perf_counter()
         action, reply = broker.act(frame)
         if reply is not None:
@@ -62,13 +74,13 @@ def run_episode(env: mw.MetaWorldEnv, policy: Policy, episode: int, cfg: EvalCon
                 chunks.append({"step": env.elapsed, "actions": np.asarray(reply["actions"]).tolist(),
                                "coarse_actions": np.asarray(reply.get("coarse_actions", [])).tolist()})  # fmt: skip
         if record:
-            video.append(np.concatenate([frame[mw.camera_key(c)] for c in env.cameras], axis=1))
+            video.append(np.concatenate([frame[env.camera_key(c)] for c in env.cameras], axis=1))
         executed.append(np.asarray(action, dtype=np.float32))
         frame, success = env.step(action)
     result = {"task": env.task, "episode": episode, "success": success, "length": env.elapsed,
               "latency_ms": latency, "prompt": env.prompt}  # fmt: skip
     if record:
-        video.append(np.concatenate([frame[mw.camera_key(c)] for c in env.cameras], axis=1))
+        video.append(np.concatenate([frame[env.camera_key(c)] for c in env.cameras], axis=1))
         ref_shift = getattr(policy, "metadata", {}).get("reference_shift", 2)
         result["recording"] = {"video": np.stack(video), "executed": np.stack(executed), "chunks": chunks,
                                "ref_shift": ref_shift}  # fmt: skip
@@ -90,7 +102,7 @@ def _worker_episode(job: tuple[EvalConfig, str, int, bool]) -> dict:
     cfg, task, episode, record = job
     key = ("env", task)
     if key not in _WORKER:
-        _WORKER[key] = mw.MetaWorldEnv(task, "eval", cfg.cameras, cfg.image_size, cfg.perturbation())
+        _WORKER[key] = make_env(cfg, task)
     return run_episode(_WORKER[key], _WORKER["policy"], episode, cfg, record)
 
 
@@ -120,13 +132,15 @@ def evaluate(policy: Policy | str, cfg: EvalConfig, out_dir: str | Path | None =
                 bar.update(1)
     else:
         policy = make_policy(policy) if isinstance(policy, str) else policy
-        envs: dict[str, mw.MetaWorldEnv] = {}
-        for _, task, episode, record in jobs:
-            if task not in envs:
-                envs[task] = mw.MetaWorldEnv(task, "eval", cfg.cameras, cfg.image_size, cfg.perturbation())
-            results.append(run_episode(envs[task], policy, episode, cfg, record))
+        env = None
+        for _, task, episode, record in jobs:  # grouped by task: one simulator open at a time
+            if env is None or env.task != task:
+                if env is not None:
+                    env.close()
+                env = make_env(cfg, task)
+            results.append(run_episode(env, policy, episode, cfg, record))
             bar.update(1)
-        for env in envs.values():
+        if env is not None:
             env.close()
     bar.close()
     order = {(t, e): i for i, (_, t, e, _) in enumerate(jobs)}

@@ -17,38 +17,42 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from acot.sim import metaworld as mw
+from acot.sim import registry
 
 
 @dataclass(frozen=True)
 class CollectConfig:
+    """Empty tasks / cameras and a zero image size mean the simulator's defaults."""
+
     out: str = "data/metaworld"
-    tasks: tuple[str, ...] = mw.DEFAULT_TASKS
+    tasks: tuple[str, ...] = ()
     episodes: int = 25  # successful demonstrations per task
-    image_size: int = 112
-    cameras: tuple[str, ...] = mw.CAMERAS
+    image_size: int = 0
+    cameras: tuple[str, ...] = ()
     workers: int = 2  # 0 = in this process
     max_attempts: int = 3  # give up on a task after episodes x max_attempts attempts
+    sim: str = "metaworld"
 
     def __post_init__(self) -> None:
         if self.episodes <= 0 or self.workers < 0 or self.max_attempts <= 0:
             raise ValueError("episodes and max_attempts must be positive, workers >= 0")
-        for task in self.tasks:
-            if not task.endswith("-v3"):
-                raise ValueError(f"task {task!r}: Meta-World v3 task names end in -v3 (e.g. {mw.MT10[0]})")
+        d = registry.defaults(self.sim)
+        object.__setattr__(self, "tasks", registry.expand_tasks(self.sim, tuple(self.tasks) or d.expert_tasks))
+        object.__setattr__(self, "cameras", tuple(self.cameras) or d.cameras)
+        object.__setattr__(self, "image_size", self.image_size or d.image_size)
 
 
 _ENVS: dict = {}
 
 
-def _env(task: str, cfg: CollectConfig) -> mw.MetaWorldEnv:
-    key = (task, cfg.image_size, cfg.cameras)
+def _env(task: str, cfg: CollectConfig):
+    key = (cfg.sim, task, cfg.image_size, cfg.cameras)
     if key not in _ENVS:
-        _ENVS[key] = mw.MetaWorldEnv(task, "train", cfg.cameras, cfg.image_size)
+        _ENVS[key] = registry.make_env(cfg.sim, task, "train", cfg.cameras, cfg.image_size)
     return _ENVS[key]
 
 
-def run_expert(env: mw.MetaWorldEnv, episode: int) -> dict[str, np.ndarray] | None:
+def run_expert(env, episode: int) -> dict[str, np.ndarray] | None:
     """One scripted episode; -> its frames (the action column is what the expert did) or None on failure."""
     frame = env.reset(episode)
     steps: list[dict] = []
@@ -113,12 +117,13 @@ def collect(cfg: CollectConfig, progress: bool = True) -> Path:
     short = {t: len(v) for t, v in done.items() if len(v) < cfg.episodes}
     if short:
         raise RuntimeError(f"the scripted expert succeeded too rarely: {short} of {cfg.episodes} episodes")
-    env = mw.MetaWorldEnv(cfg.tasks[0], "train", cfg.cameras, cfg.image_size, render=False)
-    writer = LeRobotWriter(out, fps=env.fps, features=env.features(), robot_type="sawyer")
+    env = registry.make_env(cfg.sim, cfg.tasks[0], "train", cfg.cameras, cfg.image_size, render=False)
+    writer = LeRobotWriter(out, fps=env.fps, features=env.features(), robot_type=registry.defaults(cfg.sim).robot_type)
+    env.close()
     for task in cfg.tasks:
         for episode in sorted(done[task])[: cfg.episodes]:
             with np.load(_part_path(parts, task, episode), allow_pickle=False) as data:
-                writer.add_episode({k: data[k] for k in data.files}, task=mw.instructions(task)[0])
+                writer.add_episode({k: data[k] for k in data.files}, task=registry.instruction(cfg.sim, task))
     writer.finalize()
     shutil.rmtree(parts)
     return out

@@ -85,6 +85,7 @@ class MetaWorldEnv:
     """One Meta-World task. reset(episode) picks configuration `episode % 50` of the split's benchmark seed."""
 
     state_dim = action_dim = 4
+    step_limit = 200  # evaluation episodes: Meta-World allows 500, its experts need at most ~100 on MT10
 
     def __init__(
         self,
@@ -117,13 +118,17 @@ class MetaWorldEnv:
         self.scene = SceneState(model)
         self._hand_init = np.array(self.env.hand_init_pos, dtype=np.float64)
         self.renderer = mujoco.Renderer(model, image_size, image_size) if render else None
-        self.prompt = instructions(task)[0]
+        self.instruction = self.prompt = instructions(task)[0]
         self._obs = None
         self._episode = 0
 
     @property
     def fps(self) -> int:
         return FPS
+
+    @staticmethod
+    def camera_key(camera: str) -> str:
+        return camera_key(camera)
 
     def features(self) -> dict[str, dict]:
         """LeRobot v3 feature spec of the frames this env produces."""
