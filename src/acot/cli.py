@@ -202,6 +202,27 @@ def export(checkpoint: tyro.conf.Positional[str], out: tyro.conf.Positional[str]
     print(f"wrote {export_policy(checkpoint, out, weights)}")
 
 
+def import_(
+    source: tyro.conf.Positional[str],
+    out: tyro.conf.Positional[str],
+    norm_stats: str,
+    model: str = "pi05",
+    size: Literal["paper", "tiny"] = "paper",
+    cameras: dict[str, str] | None = None,
+    state_key: str = "observation.state",
+    action_key: str = "action",
+    use_state: bool = True,
+    tokenizer: str = "",
+) -> None:
+    """A policy folder OUT from a checkpoint trained elsewhere (openpi PyTorch or LeRobot pi0.5, e.g. pi05_libero)
+    and its openpi norm_stats.json; then `acot eval OUT --sim libero` / `acot serve OUT`. --cameras MODEL_CAMERA
+    FRAME_KEY ... (default: LIBERO's image and wrist_image); --tokenizer: PaliGemma's tokenizer.json."""
+    from acot.training.export import import_policy
+
+    folder = import_policy(source, out, norm_stats, model, size, cameras, state_key, action_key, use_state, tokenizer)
+    print(f"wrote {folder}")
+
+
 def load_report(model: str, source: tyro.conf.Positional[str], size: Literal["paper", "tiny"] = "tiny") -> None:
     """Dry run of --init-from: build MODEL at SIZE, load SOURCE, print what loaded, started fresh, or failed."""
     from acot.config import make_config
@@ -240,6 +261,7 @@ COMMANDS: dict[str, Callable[..., None]] = {
     "robustness": robustness,
     "serve": serve,
     "export": export,
+    "import": import_,
     "load-report": load_report,
 }
 RAW: dict[str, Callable[[list[str]], None]] = {"train": train, "quickstart": quickstart, "ablate": ablate}

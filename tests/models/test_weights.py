@@ -3,6 +3,7 @@
 import dataclasses
 import json
 
+import numpy as np
 import pytest
 import torch
 from safetensors.torch import save_file
@@ -149,3 +150,57 @@ def test_wrong_paligemma_geometry_is_named(hf_paligemma, tmp_path):
     (tmp_path / "pg/config.json").write_text(json.dumps(config))
     with pytest.raises(WeightsError, match="num_hidden_layers"):
         load_pretrained(ACoTPolicy(TINY), tmp_path / "pg")
+
+
+def _openpi_norm_stats(path, state_dim=8, action_dim=7):
+    rng = np.random.default_rng(0)
+
+    def entry(n):
+        q01 = rng.uniform(-2, -1, n)
+        return {"mean": rng.normal(size=n).tolist(), "std": rng.uniform(0.5, 1, n).tolist(), "q01": q01.tolist(),
+                "q99": (q01 + rng.uniform(1, 3, n)).tolist()}  # fmt: skip
+
+    path.write_text(json.dumps({"norm_stats": {"state": entry(state_dim), "actions": entry(action_dim)}}))
+    return path
+
+
+def test_import_an_openpi_checkpoint_as_a_libero_policy(pi05_source, tmp_path):
+    from acot.policy import CheckpointPolicy
+    from acot.training.export import import_policy
+
+    save_file({k: v.contiguous() for k, v in _as_openpi(pi05_source).items()}, tmp_path / "model.safetensors")
+    stats = _openpi_norm_stats(tmp_path / "norm_stats.json")
+    out = import_policy(tmp_path / "model.safetensors", tmp_path / "policy", stats, model="pi05", size="tiny")
+    policy = CheckpointPolicy(out)
+    _equal(policy.model.state_dict(), pi05_source.state_dict(), pi05_source.state_dict())
+    assert policy.metadata["frame_keys"] == ["observation.images.image", "observation.images.wrist_image",
+                                             "observation.state", "prompt"]  # fmt: skip
+    rng = np.random.default_rng(1)
+    frame = {
+        "observation.images.image": rng.integers(0, 255, (224, 224, 3), dtype=np.uint8),
+        "observation.images.wrist_image": rng.integers(0, 255, (224, 224, 3), dtype=np.uint8),
+        "observation.state": rng.normal(size=8).astype(np.float32),
+        "prompt": "put the bowl on the plate",
+    }
+    actions = policy.infer(frame)["actions"]
+    assert actions.shape == (TINY.head.horizon, 7) and np.isfinite(actions).all()
+    # Unnormalized with openpi's quantiles: normalized [-1, 1] maps onto [q01, q99].
+    q = json.loads(stats.read_text())["norm_stats"]["actions"]
+    lo, hi = np.array(q["q01"]), np.array(q["q99"])
+    assert ((actions > lo - 2 * (hi - lo)) & (actions < hi + 2 * (hi - lo))).all()
+
+
+def test_import_refuses_partial_sources_and_bad_stats(pi05_source, tmp_path):
+    from acot.training.export import import_policy
+
+    save_file({k: v.contiguous() for k, v in _as_openpi(pi05_source).items()}, tmp_path / "model.safetensors")
+    stats = _openpi_norm_stats(tmp_path / "norm_stats.json")
+    with pytest.raises(ValueError, match="does not cover"):  # ACoT's IAR/AGP are not in a pi0.5 checkpoint
+        import_policy(tmp_path / "model.safetensors", tmp_path / "a", stats, model="acot", size="tiny")
+    (tmp_path / "bad.json").write_text(json.dumps({"state": {}}))
+    with pytest.raises(ValueError, match="not openpi norm stats"):
+        import_policy(tmp_path / "model.safetensors", tmp_path / "b", tmp_path / "bad.json", size="tiny")
+    with pytest.raises(KeyError, match="not model cameras"):
+        import_policy(tmp_path / "model.safetensors", tmp_path / "c", stats, size="tiny", cameras={"top": "x"})
+    assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists() and not (tmp_path / "c").exists()
+    assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".")] == []  # no half-written folder left

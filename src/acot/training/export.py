@@ -7,6 +7,9 @@
 
 `acot serve OUT`, `acot eval OUT` and `CheckpointPolicy(OUT)` load it like a checkpoint. Written to a temporary
 folder and renamed into place; an existing OUT is never overwritten.
+
+`acot import` writes the same folder from a checkpoint trained elsewhere (an openpi PyTorch or LeRobot pi0.5
+checkpoint, e.g. pi05_libero) plus openpi's norm_stats.json, so it can be evaluated and served here directly.
 """
 
 from __future__ import annotations
@@ -16,6 +19,7 @@ import shutil
 import tempfile
 from pathlib import Path
 
+import numpy as np
 from safetensors.torch import load_file, save_file
 
 from acot.training.checkpoint import check_checkpoint, latest_checkpoint
@@ -44,6 +48,105 @@ def export_policy(checkpoint: str | Path, out: str | Path, weights: str = "ema")
         config["exported_from"] = {"checkpoint": str(src), "weights": weights}
         (tmp / "config.json").write_text(json.dumps(config, indent=2))
         shutil.copy(src / "norm_stats.json", tmp / "norm_stats.json")
+        tmp.rename(out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return out
+
+
+# The openpi LIBERO example's cameras (base, then wrist), under the LeRobot LIBERO dataset keys that acot's LIBERO
+# adapter produces; they fill the model's first two cameras, the others are masked out (as openpi does).
+LIBERO_CAMERAS = ("observation.images.image", "observation.images.wrist_image")
+
+
+def openpi_norm_stats(path: str | Path, state_key: str, action_key: str) -> dict:
+    """openpi's norm_stats.json ({"norm_stats": {"state": {mean, std, q01, q99}, "actions": ...}}) -> this
+    project's statistics (quantile mode, as openpi normalizes pi0.5)."""
+    path = Path(path)
+    try:
+        stats = json.loads(path.read_text())["norm_stats"]
+        features = {}
+        for theirs, ours in (("state", state_key), ("actions", action_key)):
+            entry = stats[theirs]
+            features[ours] = {f: np.asarray(entry[f], dtype=np.float64).reshape(-1).tolist()
+                              for f in ("mean", "std", "q01", "q99")}  # fmt: skip
+            if len({len(v) for v in features[ours].values()}) != 1:
+                raise ValueError(f"{theirs}: mean/std/q01/q99 have different lengths")
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{path}: openpi norm stats not found (openpi keeps them under assets/*/)") from None
+    except (json.JSONDecodeError, KeyError, TypeError, ValueError) as exc:
+        raise ValueError(f"{path}: not openpi norm stats ({type(exc).__name__}: {exc}); expected "
+                         '{"norm_stats": {"state": {...}, "actions": {...}}}') from None  # fmt: skip
+    return {"mode": "quantile", "computed_with": {}, "features": features}
+
+
+def import_policy(
+    source: str | Path,
+    out: str | Path,
+    norm_stats: str | Path,
+    model: str = "pi05",
+    size: str = "paper",
+    cameras: dict[str, str] | None = None,
+    state_key: str = "observation.state",
+    action_key: str = "action",
+    use_state: bool = True,
+    tokenizer: str = "",
+) -> Path:
+    """A policy folder from pretrained weights (strict: every tensor the preset needs must load) and openpi norm
+    stats. cameras: model camera -> frame key (default: LIBERO's). tokenizer: a folder or tokenizer.json file;
+    pi0.5 checkpoints need PaliGemma's tokenizer (the byte tokenizer does not match their embeddings)."""
+    import torch
+
+    from acot.config import make_config
+    from acot.models import ACoTPolicy
+    from acot.models.weights import load_pretrained
+
+    out = Path(out)
+    if out.exists():
+        raise FileExistsError(f"{out} already exists; choose a new folder")
+    stats = openpi_norm_stats(norm_stats, state_key, action_key)
+    cfg = make_config(model, size)
+    cameras = dict(cameras or zip(cfg.image_keys, LIBERO_CAMERAS, strict=False))  # 2 of 2 or 3 cameras
+    unknown = sorted(set(cameras) - set(cfg.image_keys))
+    if unknown:
+        raise KeyError(f"cameras {unknown} are not model cameras; the model's cameras are {list(cfg.image_keys)}")
+    action_dim = len(stats["features"][action_key]["mean"])
+    if action_dim > cfg.action_dim:
+        raise ValueError(f"{norm_stats}: {action_dim} action dims, more than the model's {cfg.action_dim}")
+    tok_file = None
+    if tokenizer:
+        tok_file = Path(tokenizer) / "tokenizer.json" if Path(tokenizer).is_dir() else Path(tokenizer)
+        if not tok_file.is_file():
+            raise FileNotFoundError(f"{tok_file}: tokenizer not found")
+    with torch.device("cpu"):
+        policy = ACoTPolicy(cfg)
+    report = load_pretrained(policy, source, strict=True)
+    if report.initialized:
+        raise ValueError(f"{source} does not cover {len(report.initialized)} tensors of preset {model!r} (e.g. "
+                         f"{report.initialized[0]}): import a model the checkpoint fully holds (pi05 from a pi0.5 "
+                         "checkpoint), or fine-tune from it with acot train --init-from")  # fmt: skip
+    inputs = {
+        "cameras": cameras,
+        "state_key": state_key,
+        "use_state": use_state,
+        "action_key": action_key,
+        "delta_mask": [],
+        "tokenizer": "tokenizer.json" if tok_file else "",
+        "action_dim": action_dim,
+    }
+    origin = {"weights": str(source), "norm_stats": str(norm_stats), "layout": report.layout}
+    config = {"model": cfg.to_dict(), "train": {"model": model, "size": size}, "inputs": inputs,
+              "imported_from": origin}  # fmt: skip
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+    try:
+        tensors = {k: v.contiguous() for k, v in policy.state_dict().items()}
+        save_file(tensors, tmp / "model.safetensors", metadata={"source": str(source)})
+        (tmp / "norm_stats.json").write_text(json.dumps(stats, indent=2))
+        if tok_file:
+            shutil.copy(tok_file, tmp / "tokenizer.json")
+        (tmp / "config.json").write_text(json.dumps(config, indent=2))
         tmp.rename(out)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
