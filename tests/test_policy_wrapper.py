@@ -43,6 +43,9 @@ def test_policy_matches_the_training_transforms(checkpoint):
     assert reply["coarse_actions"].shape == (policy.cfg.reference.horizon, 4)
     again = CheckpointPolicy(ckpt, seed=0).infer(frame)
     np.testing.assert_array_equal(reply["actions"], again["actions"])
+    run_folder = CheckpointPolicy(ckpt.parent, seed=0)  # a run folder means its latest step
+    assert run_folder.path == ckpt
+    np.testing.assert_array_equal(run_folder.infer(frame)["actions"], reply["actions"])
     norm_chunk = ds.normalizer.normalize("action", reply["actions"] - np.where(DELTA, frame["observation.state"], 0))
     raw_back = policy.outputs(norm_chunk.astype(np.float32), frame["observation.state"])
     np.testing.assert_allclose(raw_back, reply["actions"], rtol=1e-4, atol=1e-4)
@@ -116,3 +119,32 @@ def test_export_is_a_self_contained_policy(checkpoint, tmp_path):
     (out / "norm_stats.json").unlink()
     with pytest.raises(CheckpointError, match="norm_stats.json"):
         CheckpointPolicy(out)
+
+
+def test_action_errors_with_and_without_the_true_reference(checkpoint, monkeypatch):
+    from acot.data.dataset import collate
+    from acot.eval import offline
+    from acot.models.acot import ACoTPolicy
+
+    root, ckpt = checkpoint
+    errors = offline.action_errors(ckpt, root, frames=6, batch_size=4)
+    assert set(errors) == {"head", "head_true_ref", "reference", "frames"} and errors["frames"] == 6
+    assert all(np.isfinite(v) and v >= 0 for v in errors.values())
+    assert errors["head"] != errors["head_true_ref"]  # the supplied reference really guides the head
+    # A perfect EAR (its reference replaced by the truth) makes the two head errors equal.
+    truths = []
+
+    def recording(samples):
+        obs, targets = collate(samples)
+        truths.append(targets.reference)
+        return obs, targets
+
+    real = ACoTPolicy.sample_actions
+
+    def perfect(self, obs, *, reference=None, **kw):
+        return real(self, obs, reference=truths[-1] if reference is None else reference, **kw)
+
+    monkeypatch.setattr(offline, "collate", recording)
+    monkeypatch.setattr(ACoTPolicy, "sample_actions", perfect)
+    again = offline.action_errors(ckpt, root, frames=6, batch_size=4)
+    assert again["head"] == pytest.approx(again["head_true_ref"], rel=1e-6)

@@ -1,5 +1,6 @@
 """A shortened quickstart pipeline end to end: every artifact of the report exists and is well-formed."""
 
+import dataclasses
 import json
 
 import av
@@ -55,5 +56,10 @@ def test_ablate_reuses_cells_and_prints_tables(short_run, tmp_path):
     assert [r.split("|")[1].strip() for r in rows[2:]] == ["baseline", "+EAR", "+IAR", "+EAR+IAR"]
     assert all(r.split("|")[-2].strip() == "2" for r in rows[2:])  # two seeds per row
     assert (tmp_path / "abl/ablations.md").is_file()
+    # A subset of rows reads the finished cells back.
+    some = ablate(dataclasses.replace(abl, cells=("baseline", "+EAR+IAR")), progress=False)["modules"].splitlines()
+    assert [r.split("|")[1].strip() for r in some[2:]] == ["baseline", "+EAR+IAR"] and some[2] == rows[2]
     with pytest.raises(ValueError, match="unknown ablation"):
         AblateConfig(tables=("nope",))
+    with pytest.raises(ValueError, match="in none of the tables"):
+        AblateConfig(tables=("modules",), cells=("600M head",))

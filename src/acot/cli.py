@@ -99,16 +99,18 @@ def collect(
     episodes: int = 25,
     image_size: int = 0,
     workers: int = 2,
+    split: Literal["train", "eval"] = "train",
 ) -> None:
     """Scripted-expert demonstrations as a LeRobot v3 dataset (resumable). Meta-World default: the quickstart
     subset reach / drawer-close / button-press-topdown (--tasks takes MT10 names); --sim libero: the
     libero_spatial pick-and-place tasks the scripted expert solves (needs the [libero] extra).
-    Default OUT: data/SIM; default image size: 112 (Meta-World), 224 (LIBERO)."""
+    Default OUT: data/SIM; default image size: 112 (Meta-World), 224 (LIBERO). --split eval records the
+    evaluation starts instead (held-out frames for `acot action-errors`; never train on them)."""
     from acot.sim.collect import CollectConfig
     from acot.sim.collect import collect as run_collect
 
     cfg = CollectConfig(out=out or f"data/{sim}", tasks=tasks, episodes=episodes, image_size=image_size,
-                        workers=workers, sim=sim)  # fmt: skip
+                        workers=workers, sim=sim, split=split)  # fmt: skip
     print(f"wrote {run_collect(cfg)}")
 
 
@@ -170,6 +172,18 @@ def robustness(
     cfg = _eval_config(sim, tasks, episodes, replan, max_steps, workers, "", seed, 0, image_size)
     folder = out or (f"{policy.rstrip('/')}/robustness" if "://" not in policy else "runs/robustness")
     print(robustness_table({policy: run_robustness(policy, cfg, folder, level)}))
+
+
+def action_errors(checkpoints: tyro.conf.Positional[tuple[str, ...]], root: str, frames: int = 256) -> None:
+    """Action error (normalized MSE) of each CHECKPOINT on ROOT's frames: the head with the EAR's reference,
+    the head with the true reference (teacher forcing), and the EAR's reference itself."""
+    from acot.eval.offline import action_errors as run
+
+    print("| checkpoint | head | head, true reference | EAR reference | frames |\n|---|---|---|---|---|")
+    for ckpt in checkpoints:
+        r = run(ckpt, root, frames)
+        cells = [f"{r[k]:.4f}" if k in r else "-" for k in ("head", "head_true_ref", "reference")]
+        print(f"| {ckpt} | " + " | ".join(cells) + f" | {int(r['frames'])} |", flush=True)
 
 
 def serve(
@@ -259,6 +273,7 @@ COMMANDS: dict[str, Callable[..., None]] = {
     "collect": collect,
     "eval": evaluate,
     "robustness": robustness,
+    "action-errors": action_errors,
     "serve": serve,
     "export": export,
     "import": import_,

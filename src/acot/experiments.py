@@ -221,6 +221,7 @@ class AblateConfig:
     demos: int = 25
     budget: Budget = Budget()
     robustness_level: int = 2
+    cells: tuple[str, ...] = ()  # only these rows (e.g. baseline +EAR+IAR) when compute is short; () = all
 
     def __post_init__(self) -> None:
         unknown = sorted(set(self.tables) - {*TABLES, "robustness"})
@@ -228,6 +229,13 @@ class AblateConfig:
             raise ValueError(f"unknown ablation tables {unknown}; choose from {[*TABLES, 'robustness']}")
         if not self.seeds:
             raise ValueError("at least one seed")
+        names = {c.name for t in self.tables if t in TABLES for c in TABLES[t]} | {"baseline", "+EAR+IAR"}
+        missing = sorted(set(self.cells) - names)
+        if missing:
+            raise ValueError(f"cells {missing} are in none of the tables {list(self.tables)}; rows: {sorted(names)}")
+
+    def wants(self, cell: Cell) -> bool:
+        return not self.cells or cell.name in self.cells
 
 
 def seed_table(rows: dict[str, list[dict]], tasks: tuple[str, ...]) -> str:
@@ -255,7 +263,7 @@ def ablate(cfg: AblateConfig, progress: bool = True) -> dict[str, str]:
         if table == "robustness":
             continue
         rows = {}
-        for cell in TABLES[table]:
+        for cell in filter(cfg.wants, TABLES[table]):
             runs = [run_cell(dataclasses.replace(cell, seed=s), data, cells_dir, cfg.tasks, cfg.budget, progress)
                     for s in cfg.seeds]  # fmt: skip
             rows[cell.name] = [r["summary"] for r in runs]
@@ -263,7 +271,7 @@ def ablate(cfg: AblateConfig, progress: bool = True) -> dict[str, str]:
         print(f"## {table}\n\n{tables[table]}")
     if "robustness" in cfg.tables:
         rows = {}
-        for cell in (Cell("baseline", "pi05"), Cell("+EAR+IAR", "acot")):
+        for cell in filter(cfg.wants, (Cell("baseline", "pi05"), Cell("+EAR+IAR", "acot"))):
             per_seed = []
             for s in cfg.seeds:
                 c = dataclasses.replace(cell, seed=s)

@@ -23,7 +23,7 @@ from acot.data.dataset import collate_observations
 from acot.data.pipeline import InputTransform, OutputTransform
 from acot.data.transforms import Normalizer
 from acot.models import ACoTPolicy
-from acot.training.checkpoint import CheckpointError, load_weights, weights_file
+from acot.training.checkpoint import CheckpointError, load_weights, resolve_policy_path, weights_file
 
 
 class Policy(Protocol):
@@ -62,7 +62,7 @@ class CheckpointPolicy:
         ref_num_steps: int | None = None,
         seed: int = 0,
     ):
-        self.path = Path(checkpoint)
+        self.path = checkpoint = resolve_policy_path(checkpoint)  # a run folder means its latest step
         self.cfg, self.spec, self.normalizer, config = load_checkpoint_parts(checkpoint)
         self.device = torch.device(device)
         self.model = ACoTPolicy(self.cfg)

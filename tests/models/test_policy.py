@@ -144,6 +144,15 @@ def test_teacher_forcing_in_training_sampled_reference_at_inference(preset, monk
     out = policy.sample_actions(obs, noise=noise, ref_noise=ref_noise)
     assert len(seen) == 1 and torch.equal(seen[0], out["coarse_actions"])
     assert not torch.allclose(out["coarse_actions"], targets.reference)
+    # A supplied reference replaces the EAR's in the guidance (teacher forcing at inference, for analysis):
+    # supplying the EAR's own reference changes nothing, the true one changes the actions.
+    same = policy.sample_actions(obs, noise=noise, ref_noise=ref_noise, reference=out["coarse_actions"])
+    torch.testing.assert_close(same["actions"], out["actions"], rtol=0, atol=0)
+    forced = policy.sample_actions(obs, noise=noise, ref_noise=ref_noise, reference=targets.reference)
+    assert torch.equal(forced["coarse_actions"], out["coarse_actions"])
+    assert not torch.allclose(forced["actions"], out["actions"])
+    with pytest.raises(ValueError, match="reference has shape"):
+        policy.sample_actions(obs, noise=noise, ref_noise=ref_noise, reference=targets.reference[:, :3])
 
 
 @pytest.mark.parametrize("preset", MAIN)

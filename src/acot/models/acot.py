@@ -117,8 +117,12 @@ class ACoTPolicy(nn.Module):
         num_steps: int | None = None,
         ref_num_steps: int | None = None,
         generator: torch.Generator | None = None,
+        reference: torch.Tensor | None = None,
     ) -> dict[str, torch.Tensor | None]:
-        """-> actions "b H a" and coarse_actions "b H_ref a" (None without EAR), in the model's action space."""
+        """-> actions "b H a" and coarse_actions "b H_ref a" (None without EAR), in the model's action space.
+
+        reference "b H_ref a": guide the head with this reference instead of the EAR's (training's teacher
+        forcing at inference; for analysis, e.g. how much the head relies on the reference being right)."""
         cfg, b = self.cfg, obs.batch_size
         device = obs.tokens.device
         state = self._state(obs)
@@ -134,7 +138,9 @@ class ACoTPolicy(nn.Module):
                 coarse.float(),
                 ref_num_steps or cfg.reference.num_steps,
             )
-            z_ex = self.ear.embed(coarse)
+            if reference is not None:
+                self._check_chunk("reference", reference, cfg.reference.horizon, b)
+            z_ex = self.ear.embed(coarse if reference is None else reference.float())
         shape = (b, cfg.head.horizon, cfg.action_dim)
         x = torch.randn(shape, generator=generator, device=device) if noise is None else noise
         self._check_chunk("noise", x, cfg.head.horizon, b)

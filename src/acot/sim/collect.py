@@ -32,10 +32,13 @@ class CollectConfig:
     workers: int = 2  # 0 = in this process
     max_attempts: int = 3  # give up on a task after episodes x max_attempts attempts
     sim: str = "metaworld"
+    split: str = "train"  # "eval": demonstrations from the evaluation starts (held-out data for analysis only)
 
     def __post_init__(self) -> None:
         if self.episodes <= 0 or self.workers < 0 or self.max_attempts <= 0:
             raise ValueError("episodes and max_attempts must be positive, workers >= 0")
+        if self.split not in ("train", "eval"):
+            raise ValueError(f"split {self.split!r}: choose 'train' or 'eval'")
         d = registry.defaults(self.sim)
         object.__setattr__(self, "tasks", registry.expand_tasks(self.sim, tuple(self.tasks) or d.expert_tasks))
         object.__setattr__(self, "cameras", tuple(self.cameras) or d.cameras)
@@ -46,9 +49,9 @@ _ENVS: dict = {}
 
 
 def _env(task: str, cfg: CollectConfig):
-    key = (cfg.sim, task, cfg.image_size, cfg.cameras)
+    key = (cfg.sim, task, cfg.split, cfg.image_size, cfg.cameras)
     if key not in _ENVS:
-        _ENVS[key] = registry.make_env(cfg.sim, task, "train", cfg.cameras, cfg.image_size)
+        _ENVS[key] = registry.make_env(cfg.sim, task, cfg.split, cfg.cameras, cfg.image_size)
     return _ENVS[key]
 
 

@@ -134,6 +134,14 @@ def check_state_fits(own: dict[str, torch.Tensor], tensors: dict[str, torch.Tens
         )
 
 
+def resolve_policy_path(path: str | Path) -> Path:
+    """A step folder or exported policy as given; a run folder (holding step_* folders) -> its latest step."""
+    path = Path(path)
+    if path.is_dir() and not (path / "train_state.json").is_file() and not (path / "config.json").is_file():
+        return latest_checkpoint(path) or path
+    return path
+
+
 def weights_file(path: str | Path, which: str = "ema") -> Path:
     """A training checkpoint's `which` weights, or an exported policy's model.safetensors (see `acot export`)."""
     path = Path(path)

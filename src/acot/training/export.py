@@ -22,14 +22,11 @@ from pathlib import Path
 import numpy as np
 from safetensors.torch import load_file, save_file
 
-from acot.training.checkpoint import check_checkpoint, latest_checkpoint
+from acot.training.checkpoint import check_checkpoint, resolve_policy_path
 
 
 def export_policy(checkpoint: str | Path, out: str | Path, weights: str = "ema") -> Path:
-    src = Path(checkpoint)
-    if src.is_dir() and not (src / "train_state.json").is_file():  # a run folder: its latest checkpoint
-        src = latest_checkpoint(src) or src
-    src = check_checkpoint(src)
+    src = check_checkpoint(resolve_policy_path(checkpoint))
     out = Path(out)
     if out.exists():
         raise FileExistsError(f"{out} already exists; choose a new folder")
