@@ -38,6 +38,9 @@ class EvalConfig:
     image_size: int = 0
     cameras: tuple[str, ...] = ()
     sim: str = "metaworld"
+    # torch threads of a policy run in the rollout process(es): with a software renderer alternating with the
+    # policy, one thread is fastest (LIBERO, 2 busy cores: 127 ms per chunk vs 571 ms with 2 threads); 0 = leave
+    policy_threads: int = 1
 
     def __post_init__(self) -> None:
         if self.episodes <= 0 or self.replan <= 0 or self.max_steps < 0 or self.workers <= 0:
@@ -91,10 +94,10 @@ def run_episode(env, policy: Policy, episode: int, cfg: EvalConfig, record: bool
 _WORKER: dict = {}
 
 
-def _init_worker(policy_spec: str) -> None:
+def _init_worker(policy_spec: str, threads: int) -> None:
     import torch
 
-    torch.set_num_threads(1)
+    torch.set_num_threads(threads or 1)  # one process per core already
     _WORKER["policy"] = make_policy(policy_spec)
 
 
@@ -126,22 +129,30 @@ def evaluate(policy: Policy | str, cfg: EvalConfig, out_dir: str | Path | None =
     results = []
     bar = tqdm(total=len(jobs), desc="eval", disable=not progress, dynamic_ncols=True)
     if isinstance(policy, str) and cfg.workers > 1:
-        with mp.get_context("spawn").Pool(cfg.workers, _init_worker, (policy,)) as pool:
+        with mp.get_context("spawn").Pool(cfg.workers, _init_worker, (policy, cfg.policy_threads)) as pool:
             for r in pool.imap_unordered(_worker_episode, jobs):
                 results.append(r)
                 bar.update(1)
     else:
-        policy = make_policy(policy) if isinstance(policy, str) else policy
+        import torch
+
+        threads = torch.get_num_threads()
+        if cfg.policy_threads:
+            torch.set_num_threads(cfg.policy_threads)
         env = None
-        for _, task, episode, record in jobs:  # grouped by task: one simulator open at a time
-            if env is None or env.task != task:
-                if env is not None:
-                    env.close()
-                env = make_env(cfg, task)
-            results.append(run_episode(env, policy, episode, cfg, record))
-            bar.update(1)
-        if env is not None:
-            env.close()
+        try:
+            policy = make_policy(policy) if isinstance(policy, str) else policy
+            for _, task, episode, record in jobs:  # grouped by task: one simulator open at a time
+                if env is None or env.task != task:
+                    if env is not None:
+                        env.close()
+                    env = make_env(cfg, task)
+                results.append(run_episode(env, policy, episode, cfg, record))
+                bar.update(1)
+        finally:
+            torch.set_num_threads(threads)
+            if env is not None:
+                env.close()
     bar.close()
     order = {(t, e): i for i, (_, t, e, _) in enumerate(jobs)}
     results.sort(key=lambda r: order[(r["task"], r["episode"])])
