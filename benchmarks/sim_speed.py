@@ -9,6 +9,7 @@ each simulator at its default (Meta-World 112 px, LIBERO 224 px). Env creation a
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import statistics
 import time
 
@@ -41,11 +42,9 @@ def main() -> None:
     ap.add_argument("--libero-tasks", nargs="*", default=["libero_spatial/0", "libero_10/0"])
     args = ap.parse_args()
     rows = [("metaworld", t) for t in args.tasks]
-    try:
-        import libero.libero  # noqa: F401
-
+    if importlib.util.find_spec("libero") is not None:  # not imported here: MuJoCo's GL backend is chosen later
         rows += [("libero", t) for t in args.libero_tasks]
-    except ImportError:
+    else:
         print("LIBERO: not installed (pip install -e '.[libero]'); Meta-World rows only.\n")
     print("| simulator | task | steps/s, no images | steps/s, 2 cameras | px | ratio |")
     print("|---|---|---|---|---|---|")

@@ -136,3 +136,17 @@ def test_perturbation_specs_are_checked():
         Perturbation.parse("gravity:1")
     with pytest.raises(ValueError, match="level"):
         Perturbation.parse("camera:9")
+
+
+def test_renders_headless_without_mujoco_gl_set():
+    """The conftest sets MUJOCO_GL; a user's shell does not. Any entry point into acot.sim must still render."""
+    import os
+    import subprocess
+    import sys
+
+    code = ("from acot.eval.rollout import EvalConfig, make_env\n"
+            "env = make_env(EvalConfig(tasks=('reach-v3',), image_size=32), 'reach-v3')\n"
+            "print(env.reset(0)['observation.images.corner2'].std() > 5)")  # fmt: skip
+    env = {k: v for k, v in os.environ.items() if k != "MUJOCO_GL"}
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
+    assert out.stdout.strip().splitlines()[-1:] == ["True"], out.stderr[-2000:]

@@ -23,11 +23,9 @@ from __future__ import annotations
 
 import os
 
-os.environ.setdefault("MUJOCO_GL", "egl")
+import numpy as np
 
-import numpy as np  # noqa: E402
-
-from acot.sim.perturb import (  # noqa: E402
+from acot.sim.perturb import (
     Perturbation,
     SceneState,
     image_noise,

@@ -11,14 +11,10 @@ software rendering (measured in ENVIRONMENT.md) and the images keep everything t
 
 from __future__ import annotations
 
-import os
+import mujoco
+import numpy as np
 
-os.environ.setdefault("MUJOCO_GL", "egl")
-
-import mujoco  # noqa: E402
-import numpy as np  # noqa: E402
-
-from acot.sim.perturb import (  # noqa: E402
+from acot.sim.perturb import (
     Perturbation,
     SceneState,
     image_noise,
