@@ -43,9 +43,10 @@ INSTALL_HINT = (
 # openpi's examples/libero step limits: the longest training demonstration of each suite plus a margin.
 STEP_LIMITS = {"libero_spatial": 220, "libero_object": 280, "libero_goal": 300, "libero_10": 520, "libero_90": 400}
 SUITES = ("libero_spatial", "libero_object", "libero_goal", "libero_10")  # the paper's four
-# libero_spatial tasks the scripted expert solves (measured: 3/3 episodes each; 6 at 2/3); 4 (bowl in a
-# drawer) and 9 (bowl on top of the cabinet) need more than a top-down rim grasp.
-EXPERT_TASKS = tuple(f"libero_spatial/{i}" for i in (0, 1, 2, 3, 5, 6, 7, 8))
+# libero_spatial tasks the scripted expert solves from fresh placements (measured, 5 episodes each: 5 5 5 4 5 4 5).
+# Left out: 4 (bowl in a drawer: 1/5) and 9 (bowl on the cabinet: 2/5) need more than a top-down rim grasp; 7
+# (bowl on the stove) solves official initial states, but LIBERO's fresh (soft) reset places that bowl off the table.
+EXPERT_TASKS = tuple(f"libero_spatial/{i}" for i in (0, 1, 2, 3, 5, 6, 8))
 SETTLE_STEPS = 10
 SETTLE_ACTION = np.array([0, 0, 0, 0, 0, 0, -1], dtype=np.float64)
 CAMERAS = ("agentview", "robot0_eye_in_hand")
