@@ -150,3 +150,23 @@ def test_renders_headless_without_mujoco_gl_set():
     env = {k: v for k, v in os.environ.items() if k != "MUJOCO_GL"}
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
     assert out.stdout.strip().splitlines()[-1:] == ["True"], out.stderr[-2000:]
+
+
+def test_layout_shift_never_makes_metaworld_resets_hang():
+    rng = np.random.default_rng(0)
+    low, high = np.array([-0.1, 0.8, 0.05, -0.1, 0.8, 0.05]), np.array([0.1, 0.9, 0.3, 0.1, 0.9, 0.3])
+    for _ in range(300):
+        vec = rng.uniform(low, high)
+        before = np.linalg.norm(vec[:2] - vec[-3:-1])
+        out = mw.shift_layout(vec, low, high, 3, rng)
+        assert np.linalg.norm(out[:2] - out[-3:-1]) >= min(before, 0.26) - 1e-12
+    # The evaluation episodes that hung a robustness run before the guard, in a subprocess with a deadline.
+    import subprocess
+    import sys
+
+    code = ("from acot.sim.metaworld import MetaWorldEnv\nfrom acot.sim.perturb import Perturbation\n"
+            "for task in ('reach-v3', 'button-press-topdown-v3'):\n"
+            "    env = MetaWorldEnv(task, 'eval', render=False, perturbation=Perturbation('layout', 2))\n"
+            "    for e in range(10): env.reset(e)\nprint('done')")  # fmt: skip
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.stdout.strip().endswith("done"), out.stderr[-2000:]

@@ -71,6 +71,24 @@ def expert_for(task: str):
     return getattr(policies, name)()
 
 
+def shift_layout(vec, low, high, level: int, rng: np.random.Generator, tries: int = 50) -> np.ndarray:
+    """Object and goal positions (Meta-World's rand vec) shifted by 3 cm x level, possibly beyond the training
+    range by up to half its width (never into the robot or off the table).
+
+    Meta-World's resets loop `while |vec[:2] - vec[-3:-1]| < d` (d up to 0.25 m) on a frozen vector: a shift that
+    brings object and goal closer than that would hang forever, so such draws are redrawn (deterministically);
+    after `tries` failures the layout stays unshifted."""
+    vec = np.asarray(vec, dtype=np.float64)
+    span = high - low
+    floor = min(float(np.linalg.norm(vec[:2] - vec[-3:-1])), 0.26) if len(vec) >= 5 else 0.0
+    for _ in range(tries):
+        shift = 0.03 * level * np.concatenate([unit(rng) for _ in range(int(np.ceil(len(vec) / 3)))])
+        out = np.clip(vec + shift[: len(vec)], low - 0.5 * span, high + 0.5 * span)
+        if len(vec) < 5 or np.linalg.norm(out[:2] - out[-3:-1]) >= floor:
+            return out
+    return vec
+
+
 def _configs(task: str, seed: int) -> list:
     import metaworld
 
@@ -147,12 +165,8 @@ class MetaWorldEnv:
         if p and p.dim == "robot":
             self.env.hand_init_pos = self._hand_init + 0.03 * p.level * unit(rng)
         if p and p.dim == "layout":
-            low, high = self.env._random_reset_space.low, self.env._random_reset_space.high
-            vec = np.asarray(self.env._last_rand_vec, dtype=np.float64)
-            shift = 0.03 * p.level * np.concatenate([unit(rng) for _ in range(int(np.ceil(len(vec) / 3)))])
-            span = high - low
-            # May leave the training range by up to half its width, but never into the robot or off the table.
-            self.env._last_rand_vec = np.clip(vec + shift[: len(vec)], low - 0.5 * span, high + 0.5 * span)
+            space = self.env._random_reset_space
+            self.env._last_rand_vec = shift_layout(self.env._last_rand_vec, space.low, space.high, p.level, rng)
         if p and p.dim == "camera":
             perturb_camera(self.env.model, [c for c in self.cameras if c != "gripperPOV"], p.level, rng)
         if p and p.dim == "light":
