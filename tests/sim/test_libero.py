@@ -9,6 +9,7 @@ from acot.eval.rollout import EvalConfig
 from acot.sim import libero as lb
 from acot.sim.collect import CollectConfig
 from acot.sim.perturb import DIMENSIONS, Perturbation
+from tests.sim.frames import changed_keys
 
 
 def test_task_names_expand_and_are_checked():
@@ -101,18 +102,6 @@ def test_scripted_expert_succeeds(task):
     assert wins >= 0.9 * 3
 
 
-def _changes(a: dict, b: dict) -> set[str]:
-    out = set()
-    for k in a:
-        if isinstance(a[k], str):
-            same = a[k] == b[k]
-        else:
-            same = np.abs(a[k].astype(np.float64) - b[k]).max() <= (8 if a[k].dtype == np.uint8 else 1e-4)
-        if not same:
-            out.add(k)
-    return out
-
-
 EXPECTED = {
     "camera": {IMAGE},
     "robot": {IMAGE, WRIST, STATE},
@@ -132,12 +121,12 @@ def test_each_perturbation_changes_only_what_it_names(env):
     for dim in DIMENSIONS:
         env.perturbation = Perturbation(dim, 2, seed=7)
         first = env.reset(2)
-        assert _changes(base, first) == EXPECTED[dim], dim
+        assert changed_keys(base, first, 1e-4) == EXPECTED[dim], dim
         moved = [k for k, v in objects.items() if np.abs(env._obs[k] - v).max() > 5e-3]
         assert bool(moved) == (dim == "layout"), (dim, moved)
-        assert _changes(first, env.reset(2)) == set(), dim  # deterministic
+        assert changed_keys(first, env.reset(2), 1e-4) == set(), dim  # deterministic
     env.perturbation = None
-    assert _changes(base, env.reset(2)) == set()  # every change undone
+    assert changed_keys(base, env.reset(2), 1e-4) == set()  # every change undone
 
 
 @libero

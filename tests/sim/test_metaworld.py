@@ -8,6 +8,7 @@ from acot.sim import collect as collect_mod
 from acot.sim import metaworld as mw
 from acot.sim.collect import CollectConfig, collect
 from acot.sim.perturb import DIMENSIONS, Perturbation
+from tests.sim.frames import changed_keys
 
 SIZE = 64
 
@@ -90,20 +91,6 @@ def test_collect_writes_a_lerobot_dataset_and_resumes(tmp_path, monkeypatch):
         collect(cfg, progress=False)
 
 
-def _changes(frame_a: dict, frame_b: dict) -> set[str]:
-    """Keys that differ; successive Meta-World resets may differ by a stray grey level in a pixel or two."""
-    changed = set()
-    for k in frame_a:
-        a, b = frame_a[k], frame_b[k]
-        if isinstance(a, str):
-            same = a == b
-        else:
-            same = np.abs(a.astype(np.float64) - b).max() <= (8 if a.dtype == np.uint8 else 1e-6)
-        if not same:
-            changed.add(k)
-    return changed
-
-
 CORNER, WRIST, STATE = "observation.images.corner2", "observation.images.gripperPOV", "observation.state"
 EXPECTED = {
     "camera": {CORNER},
@@ -121,12 +108,12 @@ def test_each_perturbation_changes_only_what_it_names(dim):
     clean = mw.MetaWorldEnv("push-v3", "eval", image_size=SIZE)
     base = clean.reset(3)
     perturbed = mw.MetaWorldEnv("push-v3", "eval", image_size=SIZE, perturbation=Perturbation(dim, 2, seed=7))
-    assert _changes(base, perturbed.reset(3)) == EXPECTED[dim]
+    assert changed_keys(base, perturbed.reset(3)) == EXPECTED[dim]
     # Deterministic, and undone on the next reset of an unperturbed env state.
     again = mw.MetaWorldEnv("push-v3", "eval", image_size=SIZE, perturbation=Perturbation(dim, 2, seed=7))
-    assert _changes(perturbed.reset(3), again.reset(3)) == set()
+    assert changed_keys(perturbed.reset(3), again.reset(3)) == set()
     perturbed.perturbation = None
-    assert _changes(base, perturbed.reset(3)) == set()
+    assert changed_keys(base, perturbed.reset(3)) == set()
 
 
 def test_perturbation_specs_are_checked():
