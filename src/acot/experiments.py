@@ -239,7 +239,8 @@ class AblateConfig:
 
 
 def seed_table(rows: dict[str, list[dict]], tasks: tuple[str, ...]) -> str:
-    """rows: name -> per-seed summaries. Mean success over seeds with a 95% interval, per task and overall."""
+    """rows: name -> per-seed summaries. Mean success over seeds with a Student-t 95% interval (clipped to
+    [0, 100]), per task and overall."""
     head = ["", *tasks, "overall", "seeds"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for name, summaries in rows.items():
@@ -247,6 +248,7 @@ def seed_table(rows: dict[str, list[dict]], tasks: tuple[str, ...]) -> str:
         for key in [*tasks, None]:
             rates = [s["overall"] if key is None else s["tasks"][key] for s in summaries]
             m, lo, hi = mean_interval([r["success_rate"] for r in rates])
+            lo, hi = max(lo, 0.0), min(hi, 1.0)  # a rate's interval, clipped to what a rate can be
             cells.append(f"{100 * m:.1f} [{100 * lo:.1f}, {100 * hi:.1f}]" if len(rates) > 1 else f"{100 * m:.1f}")
         lines.append(f"| {name} | " + " | ".join(cells) + f" | {len(summaries)} |")
     return "\n".join(lines) + "\n"

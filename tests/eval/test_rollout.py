@@ -32,8 +32,9 @@ def test_wilson_interval_matches_known_values():
     assert wilson_interval(5, 10) == pytest.approx((0.2366, 0.7634), abs=1e-4)
     assert wilson_interval(0, 10) == pytest.approx((0.0, 0.2775), abs=1e-4)
     assert wilson_interval(10, 10) == pytest.approx((0.7225, 1.0), abs=1e-4)
-    m, lo, hi = mean_interval([0.5, 0.7, 0.6])
-    assert m == pytest.approx(0.6) and lo < 0.6 < hi
+    m, lo, hi = mean_interval([0.5, 0.7, 0.6])  # sd 0.1, n 3, t(2) = 4.303
+    assert (m, lo, hi) == pytest.approx((0.6, 0.6 - 4.303 * 0.1 / 3**0.5, 0.6 + 4.303 * 0.1 / 3**0.5))
+    assert mean_interval([0.6, 0.6]) == pytest.approx((0.6, 0.6, 0.6)) and mean_interval([0.4]) == (0.4, 0.4, 0.4)
 
 
 def test_broker_replans_on_schedule():

@@ -18,15 +18,23 @@ def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, flo
     return max(0.0, centre - half), min(1.0, centre + half)
 
 
-def mean_interval(values: list[float], z: float = 1.96) -> tuple[float, float, float]:
-    """Mean and normal 95% interval over seeds: (mean, low, high); a single value has no spread."""
+# Two-sided 95% Student-t quantiles by degrees of freedom: with 2-3 seeds a normal interval would be several
+# times too narrow. Beyond 30 the normal 1.96 is used.
+_T975 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262, 10: 2.228,
+         11: 2.201, 12: 2.179, 13: 2.160, 14: 2.145, 15: 2.131, 16: 2.120, 17: 2.110, 18: 2.101, 19: 2.093,
+         20: 2.086, 21: 2.080, 22: 2.074, 23: 2.069, 24: 2.064, 25: 2.060, 26: 2.056, 27: 2.052, 28: 2.048,
+         29: 2.045, 30: 2.042}  # fmt: skip
+
+
+def mean_interval(values: list[float]) -> tuple[float, float, float]:
+    """Mean over seeds with its Student-t 95% interval: (mean, low, high); a single value has no spread."""
     x = np.asarray(values, dtype=np.float64)
     if len(x) == 0:
         return float("nan"), float("nan"), float("nan")
     m = float(x.mean())
     if len(x) == 1:
         return m, m, m
-    half = z * float(x.std(ddof=1)) / math.sqrt(len(x))
+    half = _T975.get(len(x) - 1, 1.96) * float(x.std(ddof=1)) / math.sqrt(len(x))
     return m, m - half, m + half
 
 
