@@ -148,3 +148,18 @@ def test_action_errors_with_and_without_the_true_reference(checkpoint, monkeypat
     monkeypatch.setattr(ACoTPolicy, "sample_actions", perfect)
     again = offline.action_errors(ckpt, root, frames=6, batch_size=4)
     assert again["head"] == pytest.approx(again["head_true_ref"], rel=1e-6)
+
+
+def test_action_errors_refuse_another_embodiment(checkpoint, tmp_path):
+    import json
+    import shutil
+
+    from acot.eval.offline import action_errors
+
+    root, ckpt = checkpoint
+    other = shutil.copytree(ckpt, tmp_path / "step")
+    config = json.loads((other / "config.json").read_text())
+    config["inputs"]["action_dim"] = 3
+    (other / "config.json").write_text(json.dumps(config))
+    with pytest.raises(ValueError, match="4-dim 'action', but .* 3-dim actions"):
+        action_errors(other, root, frames=2)

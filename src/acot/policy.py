@@ -68,9 +68,9 @@ class CheckpointPolicy:
         self.model = ACoTPolicy(self.cfg)
         load_weights(checkpoint, self.model, weights)
         self.model.to(self.device).eval()
+        if self.spec["tokenizer"] and (self.path / "tokenizer.json").is_file():  # an export carries its tokenizer
+            self.spec = {**self.spec, "tokenizer": str(self.path)}
         s = self.spec
-        if s["tokenizer"] and (self.path / "tokenizer.json").is_file():  # an export carries its tokenizer
-            s = {**s, "tokenizer": str(self.path)}
         self.inputs = InputTransform(self.cfg, self.normalizer, s["cameras"], s["state_key"], s["use_state"],
                                      s["tokenizer"])  # fmt: skip
         self.outputs = OutputTransform(self.normalizer, s["action_key"], tuple(s["delta_mask"]))

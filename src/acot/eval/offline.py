@@ -33,13 +33,15 @@ def action_errors(checkpoint: str | Path, root: str | Path, frames: int = 256, b
                   seed: int = 0) -> dict[str, float]:  # fmt: skip
     policy = CheckpointPolicy(checkpoint)
     s, cfg, model = policy.spec, policy.cfg, policy.model
-    tokenizer = str(policy.path) if s["tokenizer"] and (policy.path / "tokenizer.json").is_file() else s["tokenizer"]
     data = DataConfig(root=str(root), cameras=s["cameras"], state_key=s["state_key"], action_key=s["action_key"],
-                      delta_mask=tuple(s["delta_mask"]), use_state=s["use_state"], tokenizer=tokenizer,
+                      delta_mask=tuple(s["delta_mask"]), use_state=s["use_state"], tokenizer=s["tokenizer"],
                       augment=False)  # fmt: skip
     ds = ACoTDataset(data, cfg, policy.normalizer, train=False)
-    rows = np.unique(np.linspace(0, len(ds) - 1, min(frames, len(ds))).astype(int))
     dims = int(s["action_dim"])
+    if ds.actions.shape[-1] != dims:
+        raise ValueError(f"{root}: {ds.actions.shape[-1]}-dim {s['action_key']!r}, but {checkpoint} was trained on "
+                         f"{dims}-dim actions; pass a dataset of the same embodiment")  # fmt: skip
+    rows = np.unique(np.linspace(0, len(ds) - 1, min(frames, len(ds))).astype(int))
     gen = torch.Generator().manual_seed(seed)
     sums: dict[str, list[float]] = {}
 

@@ -47,10 +47,9 @@ class EvalConfig:
             raise ValueError("episodes, replan and workers must be positive, max_steps >= 0")
         if self.perturb:
             Perturbation.parse(self.perturb)
-        d = registry.defaults(self.sim)
-        object.__setattr__(self, "tasks", registry.expand_tasks(self.sim, tuple(self.tasks) or d.tasks))
-        object.__setattr__(self, "cameras", tuple(self.cameras) or d.cameras)
-        object.__setattr__(self, "image_size", self.image_size or d.image_size)
+        resolved = registry.resolve(self.sim, self.tasks, self.cameras, self.image_size)
+        for name, value in zip(("tasks", "cameras", "image_size"), resolved, strict=True):
+            object.__setattr__(self, name, value)
 
     def perturbation(self) -> Perturbation | None:
         return Perturbation.parse(self.perturb, self.seed) if self.perturb else None

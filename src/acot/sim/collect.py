@@ -39,10 +39,9 @@ class CollectConfig:
             raise ValueError("episodes and max_attempts must be positive, workers >= 0")
         if self.split not in ("train", "eval"):
             raise ValueError(f"split {self.split!r}: choose 'train' or 'eval'")
-        d = registry.defaults(self.sim)
-        object.__setattr__(self, "tasks", registry.expand_tasks(self.sim, tuple(self.tasks) or d.expert_tasks))
-        object.__setattr__(self, "cameras", tuple(self.cameras) or d.cameras)
-        object.__setattr__(self, "image_size", self.image_size or d.image_size)
+        resolved = registry.resolve(self.sim, self.tasks, self.cameras, self.image_size, collecting=True)
+        for name, value in zip(("tasks", "cameras", "image_size"), resolved, strict=True):
+            object.__setattr__(self, name, value)
 
 
 _ENVS: dict = {}
@@ -124,9 +123,10 @@ def collect(cfg: CollectConfig, progress: bool = True) -> Path:
     writer = LeRobotWriter(out, fps=env.fps, features=env.features(), robot_type=registry.defaults(cfg.sim).robot_type)
     env.close()
     for task in cfg.tasks:
+        prompt = registry.instruction(cfg.sim, task)  # LIBERO builds its suite for this: once per task
         for episode in sorted(done[task])[: cfg.episodes]:
             with np.load(_part_path(parts, task, episode), allow_pickle=False) as data:
-                writer.add_episode({k: data[k] for k in data.files}, task=registry.instruction(cfg.sim, task))
+                writer.add_episode({k: data[k] for k in data.files}, task=prompt)
     writer.finalize()
     shutil.rmtree(parts)
     return out

@@ -35,6 +35,15 @@ def defaults(sim: str) -> SimDefaults:
     raise ValueError(f"simulator {sim!r}: choose one of {', '.join(SIMULATORS)}")
 
 
+def resolve(sim: str, tasks: tuple[str, ...], cameras: tuple[str, ...], image_size: int,
+            collecting: bool = False) -> tuple[tuple[str, ...], tuple[str, ...], int]:  # fmt: skip
+    """A config's (tasks, cameras, image size) with empty / zero entries replaced by the simulator's defaults
+    (the expert tasks when collecting) and suites expanded."""
+    d = defaults(sim)
+    tasks = expand_tasks(sim, tuple(tasks) or (d.expert_tasks if collecting else d.tasks))
+    return tasks, tuple(cameras) or d.cameras, image_size or d.image_size
+
+
 def expand_tasks(sim: str, tasks: tuple[str, ...]) -> tuple[str, ...]:
     """Suite names -> their tasks (LIBERO); validates names without building anything."""
     defaults(sim)

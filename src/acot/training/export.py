@@ -17,6 +17,7 @@ from __future__ import annotations
 import json
 import shutil
 import tempfile
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -25,31 +26,50 @@ from safetensors.torch import load_file, save_file
 from acot.training.checkpoint import check_checkpoint, resolve_policy_path
 
 
-def export_policy(checkpoint: str | Path, out: str | Path, weights: str = "ema") -> Path:
-    src = check_checkpoint(resolve_policy_path(checkpoint))
+def _new_folder(out: str | Path) -> Path:
     out = Path(out)
     if out.exists():
         raise FileExistsError(f"{out} already exists; choose a new folder")
-    config = json.loads((src / "config.json").read_text())
+    return out
+
+
+def _tokenizer_file(path: str | Path) -> Path:
+    """A folder holding tokenizer.json, or the file itself."""
+    return Path(path) / "tokenizer.json" if Path(path).is_dir() else Path(path)
+
+
+def _publish(out: Path, fill: Callable[[Path], None]) -> Path:
+    """Fill a temporary sibling of OUT, then rename it into place: an error never leaves a half-written folder."""
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
     try:
+        fill(tmp)
+        tmp.rename(out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return out
+
+
+def export_policy(checkpoint: str | Path, out: str | Path, weights: str = "ema") -> Path:
+    src = check_checkpoint(resolve_policy_path(checkpoint))
+    out = _new_folder(out)
+    config = json.loads((src / "config.json").read_text())
+
+    def fill(tmp: Path) -> None:
         tensors = load_file(src / f"{weights}.safetensors")
         save_file(tensors, tmp / "model.safetensors", metadata={"source": str(src), "weights": weights})
         tokenizer = config.get("inputs", {}).get("tokenizer", "")
         if tokenizer:
-            file = Path(tokenizer) / "tokenizer.json" if Path(tokenizer).is_dir() else Path(tokenizer)
+            file = _tokenizer_file(tokenizer)
             if not file.is_file():
                 raise FileNotFoundError(f"{file}: the run's tokenizer is gone; it cannot be exported")
             shutil.copy(file, tmp / "tokenizer.json")
         config["exported_from"] = {"checkpoint": str(src), "weights": weights}
         (tmp / "config.json").write_text(json.dumps(config, indent=2))
         shutil.copy(src / "norm_stats.json", tmp / "norm_stats.json")
-        tmp.rename(out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    return out
+
+    return _publish(out, fill)
 
 
 # The openpi LIBERO example's cameras (base, then wrist), under the LeRobot LIBERO dataset keys that acot's LIBERO
@@ -99,9 +119,7 @@ def import_policy(
     from acot.models import ACoTPolicy
     from acot.models.weights import load_pretrained
 
-    out = Path(out)
-    if out.exists():
-        raise FileExistsError(f"{out} already exists; choose a new folder")
+    out = _new_folder(out)
     stats = openpi_norm_stats(norm_stats, state_key, action_key)
     cfg = make_config(model, size)
     cameras = dict(cameras or zip(cfg.image_keys, LIBERO_CAMERAS, strict=False))  # 2 of 2 or 3 cameras
@@ -113,7 +131,7 @@ def import_policy(
         raise ValueError(f"{norm_stats}: {action_dim} action dims, more than the model's {cfg.action_dim}")
     tok_file = None
     if tokenizer:
-        tok_file = Path(tokenizer) / "tokenizer.json" if Path(tokenizer).is_dir() else Path(tokenizer)
+        tok_file = _tokenizer_file(tokenizer)
         if not tok_file.is_file():
             raise FileNotFoundError(f"{tok_file}: tokenizer not found")
     with torch.device("cpu"):
@@ -135,17 +153,13 @@ def import_policy(
     origin = {"weights": str(source), "norm_stats": str(norm_stats), "layout": report.layout}
     config = {"model": cfg.to_dict(), "train": {"model": model, "size": size}, "inputs": inputs,
               "imported_from": origin}  # fmt: skip
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
-    try:
+
+    def fill(tmp: Path) -> None:
         tensors = {k: v.contiguous() for k, v in policy.state_dict().items()}
         save_file(tensors, tmp / "model.safetensors", metadata={"source": str(source)})
         (tmp / "norm_stats.json").write_text(json.dumps(stats, indent=2))
         if tok_file:
             shutil.copy(tok_file, tmp / "tokenizer.json")
         (tmp / "config.json").write_text(json.dumps(config, indent=2))
-        tmp.rename(out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    return out
+
+    return _publish(out, fill)
