@@ -67,6 +67,18 @@ def paligemma_hf_config(cfg: ModelConfig) -> PaliGemmaConfig:
     )
 
 
+def text_embeddings(embed_tokens: nn.Embedding, tokens: torch.Tensor) -> torch.Tensor:
+    """Gemma token embeddings, scaled by sqrt(width) exactly once; PaliGemma's image tokens are not scaled.
+
+    transformers 5.x builds `embed_tokens` as a `GemmaTextScaledWordEmbedding` that scales in its forward (in the
+    weight dtype, as openpi's `lang_emb * sqrt(width)` does); a plain `nn.Embedding` (older transformers) does not.
+    """
+    emb = embed_tokens(tokens)
+    if hasattr(embed_tokens, "embed_scale"):
+        return emb
+    return emb * torch.tensor(math.sqrt(embed_tokens.embedding_dim), dtype=emb.dtype)
+
+
 def prefix_layer(layer: nn.Module, g, h: torch.Tensor, positions, attn_mask: torch.Tensor, last: bool):
     """One Gemma decoder layer over the prefix "b p d"; -> (h, K "b kv p dh" after RoPE, V "b kv p dh")."""
     x = layer.input_layernorm(h)
@@ -130,8 +142,7 @@ class VLMBackbone(nn.Module):
         per_image = cfg.vision.tokens_per_image
         img_mask = torch.stack([obs.image_masks[k].bool() for k in cfg.image_keys], dim=1)  # "b n"
         img_mask = img_mask.repeat_interleave(per_image, dim=1)
-        # Gemma scales token embeddings by sqrt(width); PaliGemma's image tokens are not (HF divides them first).
-        txt = self.language_model.embed_tokens(obs.tokens) * math.sqrt(cfg.llm.width)
+        txt = text_embeddings(self.language_model.embed_tokens, obs.tokens)
         return torch.cat([img, txt.to(img.dtype)], dim=1), torch.cat([img_mask, obs.token_mask.bool()], dim=1)
 
     def forward(self, obs: Observation) -> PrefixCache:
