@@ -6,7 +6,7 @@ loaded, what starts fresh, and what is missing, unexpected or of the wrong shape
 that the source should have but lacks (or has in another shape) is an error: never silently random weights.
 
 Key layouts handled (one loader, rules applied in order):
-    LeRobot pi05         model.<openpi key>
+    LeRobot pi05         model.<openpi key>   (LeRobot's own saves; the pi0.5 files it publishes use openpi's keys)
     openpi PyTorch       paligemma_with_expert.paligemma.<HF PaliGemma key>
                          paligemma_with_expert.gemma_expert.model.{layers.N.*, norm.*}
                          action_in_proj / action_out_proj / time_mlp_in / time_mlp_out (pi0.5)
@@ -15,8 +15,18 @@ Key layouts handled (one loader, rules applied in order):
                          vision_tower.vision_model.* / language_model.model.*          (older saves)
     acot checkpoints     this project's names (a step folder: EMA weights)
 
+Two properties of real sources need care:
+  - PaliGemma ties its token embedding to `lm_head`. Writers that deduplicate shared tensors
+    (`safetensors.torch.save_model`, used by openpi's conversion and LeRobot <= 0.6, and huggingface_hub's
+    `save_torch_state_dict`, used by LeRobot since) store only `...paligemma.lm_head.weight` and name
+    `embed_tokens` as its alias in the file's metadata. The embedding is read through that alias, or, in a
+    file without it, from the VLM's lm_head (as LeRobot's loader does); the report lists it under `tied`.
+  - Hugging Face's PaliGemma checkpoints pad the token table to 257216 rows; pi0 uses the first 257152
+    (256000 Gemma + 1024 location + 128 segmentation tokens). A larger table keeps its first rows (`truncated`
+    in the report); a smaller one is an error.
+
 As in the official ACoT-VLA recipe, the EAR and the action head both start from the pi0.5 action expert; the
-ACoT-only modules (IAR, AGP, the reference projector) start fresh.
+ACoT-only modules (IAR, AGP) start fresh; the EAR's action_in_proj, which also embeds Z_ex, comes from pi0.5's.
 """
 
 from __future__ import annotations
@@ -35,10 +45,14 @@ class WeightsError(ValueError):
 
 
 # Modules that never exist in a pi0.5 or PaliGemma source: they start from their own initialization.
-ACOT_ONLY = ("iar.", "agp.", "ear.ref_proj_in.", "ear.ref_proj_out.")
+ACOT_ONLY = ("iar.", "agp.")
 HEAD_PARTS = ("action_in_proj", "action_out_proj", "time_mlp_in", "time_mlp_out", "state_proj",
               "action_time_mlp_in", "action_time_mlp_out")  # fmt: skip
 IGNORED = (re.compile(r"(^|\.)lm_head\."), re.compile(r"gemma_expert\.model\.embed_tokens\."))
+# The VLM's token table: the one tensor that may come from a tied lm_head, and the one whose tail may be dropped.
+TOKEN_EMBEDDING = "backbone.paligemma.language_model.embed_tokens.weight"
+# The VLM's lm_head in each layout (after LeRobot's `model.` prefix is removed): PaliGemma ties it to the table.
+VLM_LM_HEADS = ("paligemma_with_expert.paligemma.lm_head.weight", "lm_head.weight", "language_model.lm_head.weight")
 
 
 @dataclass
@@ -48,15 +62,22 @@ class LoadReport:
     loaded: list[str] = field(default_factory=list)
     initialized: list[str] = field(default_factory=list)  # fresh by design (ACoT-only, or absent from a VLM source)
     copied: dict[str, str] = field(default_factory=dict)  # target <- source name (EAR from the pi0.5 expert)
+    tied: dict[str, str] = field(default_factory=dict)  # target <- the stored tensor it is tied to (lm_head)
+    truncated: dict[str, str] = field(default_factory=dict)  # target: "source rows -> model rows"
+    notes: list[str] = field(default_factory=list)  # what the source's config.json says about the load
     missing: list[str] = field(default_factory=list)
     unexpected: list[str] = field(default_factory=list)
     mismatched: list[str] = field(default_factory=list)  # "name: source shape vs model shape"
 
     def summary(self) -> str:
-        counts = (f"{len(self.loaded)} tensors loaded ({len(self.copied)} copied into the EAR), "
-                  f"{len(self.initialized)} newly initialized, {len(self.missing)} missing, "
-                  f"{len(self.unexpected)} unexpected, {len(self.mismatched)} mismatched")  # fmt: skip
+        counts = (f"{len(self.loaded)} tensors loaded ({len(self.copied)} copied into the EAR, {len(self.tied)} "
+                  f"tied, {len(self.truncated)} truncated), {len(self.initialized)} newly initialized, "
+                  f"{len(self.missing)} missing, {len(self.unexpected)} unexpected, "
+                  f"{len(self.mismatched)} mismatched")  # fmt: skip
         lines = [f"{self.source} ({self.layout}): {counts}"]
+        lines += [f"  tied: {name} <- {src}" for name, src in self.tied.items()]
+        lines += [f"  truncated: {name}: {rows}" for name, rows in self.truncated.items()]
+        lines += [f"  note: {note}" for note in self.notes]
         for name, items in (("missing", self.missing), ("mismatched", self.mismatched),
                             ("unexpected", self.unexpected)):  # fmt: skip
             if items:
@@ -68,15 +89,27 @@ class LoadReport:
 
 
 # ------------------------------------------------------------------------------------------------ reading
+@dataclass
+class Source:
+    """A source's stored tensors, the file each came from (for errors), and the names its writer deduplicated."""
+
+    tensors: dict[str, torch.Tensor]
+    files: dict[str, Path]
+    aliases: dict[str, str]  # a name the file does not store -> the stored tensor it shares memory with
+
+
 def _safetensors_files(path: Path) -> list[Path]:
     if path.is_file():
         return [path]
     index = path / "model.safetensors.index.json"
     if index.is_file():
         try:
-            shards = sorted(set(json.loads(index.read_text())["weight_map"].values()))
-        except (json.JSONDecodeError, KeyError) as exc:
-            raise WeightsError(f"{index}: malformed shard index ({exc})") from None
+            weight_map = json.loads(index.read_text())["weight_map"]
+        except (json.JSONDecodeError, KeyError, TypeError) as exc:
+            raise WeightsError(f"{index}: malformed shard index ({exc!r})") from None
+        if not isinstance(weight_map, dict):
+            raise WeightsError(f"{index}: malformed shard index (weight_map is not a mapping of names to files)")
+        shards = sorted(set(weight_map.values()))
         missing = [s for s in shards if not (path / s).is_file()]
         if missing:
             raise WeightsError(f"{index}: shards {missing} are missing")
@@ -90,19 +123,35 @@ def _safetensors_files(path: Path) -> list[Path]:
     return found
 
 
-def read_tensors(path: str | Path) -> dict[str, torch.Tensor]:
+def _aliases(metadata: dict[str, str], stored: set[str]) -> dict[str, str]:
+    """save_model / save_torch_state_dict drop all but one name of tensors sharing memory and record each dropped
+    name as a metadata entry `dropped -> kept`; other metadata (e.g. `format: pt`) names no stored tensor."""
+    return {k: v for k, v in metadata.items() if k not in stored and v in stored}
+
+
+def read_source(path: str | Path) -> Source:
+    """Every tensor of a file, a sharded folder or a folder's weights file. Corrupt files are a WeightsError
+    naming the file. The files are only read (get_tensor gives tensors of their own, not views of the file)."""
     path = Path(path)
     if not path.exists():
         raise WeightsError(f"{path}: not found")
-    out: dict[str, torch.Tensor] = {}
+    source = Source({}, {}, {})
     for file in _safetensors_files(path):
         try:
             with safe_open(str(file), framework="pt") as f:
-                for key in f.keys():
-                    out[key] = f.get_tensor(key)
-        except Exception as exc:  # safetensors raises its own error types for corrupt headers
+                keys = set(f.keys())
+                source.aliases |= _aliases(f.metadata() or {}, keys)
+                for key in keys:
+                    source.tensors[key] = f.get_tensor(key)
+                    source.files[key] = file
+        except Exception as exc:  # safetensors raises its own error types for corrupt headers and truncated data
             raise WeightsError(f"{file}: cannot read safetensors ({exc})") from None
-    return out
+    return source
+
+
+def read_tensors(path: str | Path) -> dict[str, torch.Tensor]:
+    """The stored tensors only (no aliases): for callers that just want a source's state dict."""
+    return read_source(path).tensors
 
 
 def detect_layout(keys) -> str:
@@ -146,73 +195,141 @@ def rename(key: str, layout: str) -> str | None:
     return key  # reported as unexpected
 
 
+def is_vlm_lm_head(key: str, layout: str) -> bool:
+    if layout == "acot":
+        return False
+    return (key.removeprefix("model.") if layout == "lerobot_pi05" else key) in VLM_LM_HEADS
+
+
 def _fresh(name: str, layout: str) -> bool:
     if name.startswith(ACOT_ONLY):
         return True
     return layout == "hf_paligemma" and not name.startswith("backbone.")
 
 
-# ------------------------------------------------------------------------------------------------ loading
-def load_pretrained(model: torch.nn.Module, path: str | Path, strict: bool = True) -> LoadReport:
-    """Load a pretrained source into `model` (an ACoTPolicy); -> the report. Raises WeightsError (with the
-    report) when a required tensor is missing or has the wrong shape, unless strict=False."""
-    path = Path(path)
-    if path.is_dir() and (path / "train_state.json").is_file():  # one of our step folders: its EMA weights
-        path = path / "ema.safetensors"
-    if path.is_dir() and hasattr(model, "backbone"):
-        check_paligemma_config(path, model.backbone.paligemma.config.to_dict())
-    source = read_tensors(path)
-    layout = detect_layout(source)
-    report = LoadReport(str(path), layout)
-    own = model.state_dict()
-    renamed: dict[str, torch.Tensor] = {}
-    for key, tensor in source.items():
+# ------------------------------------------------------------------------------------------------ matching
+def match_names(source: Source, layout: str, own: dict, report: LoadReport) -> dict[str, str]:
+    """-> {model name: stored source name}. A name the writer deduplicated resolves to the tensor it shares."""
+    origin: dict[str, str] = {}
+    names = {key: key for key in source.tensors} | source.aliases
+    for key, stored in names.items():
         name = rename(key, layout)
         if name is None:
             continue
         if name not in own:
             report.unexpected.append(key)
             continue
-        renamed[name] = tensor
-    # The EAR (when the model has one) starts from the pi0.5 action expert, like the head.
-    if not any(k.startswith("ear.") for k in renamed):
-        for name in own:
-            if name.startswith("ear.denoiser."):
-                src = "head." + name.removeprefix("ear.denoiser.")
-                if src in renamed:
-                    renamed[name] = renamed[src]
-                    report.copied[name] = src
+        origin[name] = stored
+        if stored != key:
+            report.tied[name] = stored
+    return origin
+
+
+def tie_token_embedding(source: Source, layout: str, origin: dict[str, str], report: LoadReport) -> None:
+    """A source that stores PaliGemma's lm_head but no embedding (and no alias for it) is a tied pair written by
+    a tool that dropped the metadata; LeRobot's loader fills the embedding from the lm_head the same way."""
+    if TOKEN_EMBEDDING in origin:
+        return
+    heads = [key for key in source.tensors if is_vlm_lm_head(key, layout)]
+    if heads:
+        origin[TOKEN_EMBEDDING] = report.tied[TOKEN_EMBEDDING] = heads[0]
+
+
+def copy_expert_into_ear(own: dict, origin: dict[str, str], report: LoadReport) -> None:
+    """The EAR (when the model has one and the source has none) starts from the pi0.5 action expert, like the head."""
+    if any(name.startswith("ear.") for name in origin):
+        return
+    for name in own:
+        if name.startswith("ear.denoiser."):
+            src = "head." + name.removeprefix("ear.denoiser.")
+            if src in origin:
+                origin[name] = origin[src]
+                report.copied[name] = src
+
+
+# ------------------------------------------------------------------------------------------------ fitting
+def check_float(name: str, tensor: torch.Tensor, target: torch.Tensor, key: str, file: Path) -> None:
+    """Casting integers (a quantized table, say) into float parameters would load nonsense without a sound."""
+    if target.is_floating_point() and not tensor.is_floating_point():
+        raise WeightsError(f"{file}: {key} is {tensor.dtype}, but {name} needs floating-point values (a quantized "
+                           "checkpoint? dequantize it first)")  # fmt: skip
+
+
+def leading_rows(name: str, tensor: torch.Tensor, target: torch.Tensor) -> torch.Tensor | None:
+    """The first rows of a larger token table whose extra rows are a pure tail (same width, more rows): HF's
+    PaliGemma pads pi0's 257152 tokens to 257216 rows, and token i is row i in both. None when not so."""
+    if name != TOKEN_EMBEDDING or tensor.ndim != 2 or tensor.shape[1:] != target.shape[1:]:
+        return None
+    if tensor.shape[0] <= target.shape[0]:
+        return None
+    return tensor[: target.shape[0]]
+
+
+def fit_tensors(source: Source, origin: dict[str, str], own: dict, report: LoadReport) -> dict[str, torch.Tensor]:
+    """-> the model's new state (in the model's dtypes); mismatches, missing and fresh tensors go to the report."""
     new_state = {}
     for name, target in own.items():
-        if name in renamed:
-            t = renamed[name]
-            if tuple(t.shape) != tuple(target.shape):
-                report.mismatched.append(f"{name}: {tuple(t.shape)} vs {tuple(target.shape)}")
+        if name not in origin:
+            (report.initialized if _fresh(name, report.layout) else report.missing).append(name)
+            continue
+        key = origin[name]
+        tensor = source.tensors[key]
+        check_float(name, tensor, target, key, source.files[key])
+        if tensor.shape != target.shape:
+            rows = leading_rows(name, tensor, target)
+            if rows is None:
+                report.mismatched.append(f"{name}: {tuple(tensor.shape)} vs {tuple(target.shape)}")
                 continue
-            new_state[name] = t.to(target.dtype)
-            report.loaded.append(name)
-        elif _fresh(name, layout):
-            report.initialized.append(name)
-        else:
-            report.missing.append(name)
+            report.truncated[name] = f"{tensor.shape[0]} -> {target.shape[0]} rows"
+            tensor = rows
+        new_state[name] = tensor.to(target.dtype)
+        report.loaded.append(name)
+    return new_state
+
+
+# ------------------------------------------------------------------------------------------------ loading
+def load_pretrained(model: torch.nn.Module, path: str | Path, strict: bool = True) -> LoadReport:
+    """Load a pretrained source into `model` (an ACoTPolicy); -> the report. Raises WeightsError (with the
+    report) when a required tensor is missing or has the wrong shape, unless strict=False. A corrupt file, a
+    non-float tensor where floats are needed, or a folder config of another geometry is an error either way."""
+    path = Path(path)
+    if path.is_dir() and (path / "train_state.json").is_file():  # one of our step folders: its EMA weights
+        path = path / "ema.safetensors"
+    notes = []
+    if path.is_dir() and hasattr(model, "backbone"):
+        notes = check_paligemma_config(path, model.backbone.paligemma.config.to_dict())
+    source = read_source(path)
+    layout = detect_layout(source.tensors)
+    report = LoadReport(str(path), layout, notes=notes)
+    own = model.state_dict()
+    origin = match_names(source, layout, own, report)
+    tie_token_embedding(source, layout, origin, report)
+    copy_expert_into_ear(own, origin, report)
+    new_state = fit_tensors(source, origin, own, report)
     if strict and (report.missing or report.mismatched):
         raise WeightsError(f"cannot initialize from {path}:\n{report.summary()}")
+    # load_state_dict copies into the model's own parameters: the source tensors are never written.
     model.load_state_dict(new_state, strict=False)
     return report
 
 
-def check_paligemma_config(path: str | Path, hf_config: dict) -> None:
-    """The folder's config.json must describe the model's VLM geometry (a clear error otherwise)."""
+def check_paligemma_config(path: str | Path, hf_config: dict) -> list[str]:
+    """The folder's config.json must describe the model's VLM geometry (a clear error otherwise); -> notes on
+    what differs but still loads (a larger vocabulary, whose tail is dropped)."""
     file = Path(path) / "config.json"
     if not file.is_file():
-        return
+        return []
     try:
         theirs = json.loads(file.read_text())
     except json.JSONDecodeError as exc:
         raise WeightsError(f"{file}: not valid JSON ({exc})") from None
+    if not isinstance(theirs, dict):
+        raise WeightsError(f"{file}: not a JSON object")
     if theirs.get("model_type") != "paligemma":
-        return
-    text, vision = theirs.get("text_config", {}), theirs.get("vision_config", {})
+        return []
+    text, vision = theirs.get("text_config") or {}, theirs.get("vision_config") or {}
+    if not isinstance(text, dict) or not isinstance(vision, dict):
+        raise WeightsError(f"{file}: text_config and vision_config must be JSON objects")
     want_text, want_vision = hf_config["text_config"], hf_config["vision_config"]
     diffs = {f"text_config.{k}": (text.get(k), want_text[k])
              for k in ("hidden_size", "num_hidden_layers", "num_attention_heads", "num_key_value_heads", "head_dim")
@@ -222,3 +339,19 @@ def check_paligemma_config(path: str | Path, hf_config: dict) -> None:
               if k in vision and vision.get(k) != want_vision[k]}  # fmt: skip
     if diffs:
         raise WeightsError(f"{file}: PaliGemma geometry (folder, model) differs: {diffs}; choose the matching size")
+    return check_vocab_size(file, text.get("vocab_size"), want_text["vocab_size"])
+
+
+def check_vocab_size(file: Path, theirs: int | None, ours: int) -> list[str]:
+    """A larger vocabulary loads its first `ours` rows (HF pads PaliGemma's table past pi0's 257152 tokens); a
+    smaller one would leave token ids without an embedding."""
+    if theirs is None or theirs == ours:
+        return []
+    if not isinstance(theirs, int):
+        raise WeightsError(f"{file}: text_config.vocab_size is {theirs!r}, not a number")
+    if theirs < ours:
+        raise WeightsError(f"{file}: text_config.vocab_size {theirs} is smaller than the model's {ours}: token "
+                           f"ids {theirs}..{ours - 1} would have no embedding; choose a source with the full "
+                           "vocabulary")  # fmt: skip
+    return [f"text_config.vocab_size {theirs} > the model's {ours}: the token embedding's last {theirs - ours} rows "
+            "(padding past the tokenizer's ids) are truncated"]  # fmt: skip
