@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 
 
@@ -28,9 +29,20 @@ def velocity_target(actions: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
 
 
 def euler_times(num_steps: int) -> list[tuple[float, float]]:
-    """(t, dt) for each Euler step from t=1 down to t=0."""
-    dt = 1.0 / num_steps
-    return [(1.0 - i * dt, dt) for i in range(num_steps)]
+    """(t, dt) for each Euler step from t=1 down to t=0.
+
+    t is stepped in float32 exactly as openpi and the official ACoT code do (`time += dt` while
+    `time >= -dt / 2`): from the third step on it sits an ulp or two off 1 - i/n, and the sincos time features
+    (shortest period 4e-3) see that difference.
+    """
+    if num_steps <= 0:
+        raise ValueError(f"num_steps must be positive, got {num_steps}")
+    dt = np.float32(-1.0 / num_steps)
+    t, out = np.float32(1.0), []
+    while t >= -dt / 2:
+        out.append((float(t), float(-dt)))
+        t = np.float32(t + dt)
+    return out
 
 
 def masked_mse(pred: torch.Tensor, target: torch.Tensor, valid: torch.Tensor, dim_mask: torch.Tensor | None = None):

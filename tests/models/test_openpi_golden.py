@@ -1,0 +1,128 @@
+"""Golden test: our pi0.5 computes what openpi's own PyTorch pi0.5 (PI0Pytorch, pi05=True) computes on the same weights.
+
+tests/fixtures/openpi_pi05_tiny/ was written by scripts/openpi_golden.py (openpi in a side venv with
+transformers 4.53.2 + openpi's transformers_replace): openpi's state dict saved as openpi's converter saves it
+(safetensors.torch.save_model, so the tied embed_tokens is only an alias of lm_head in the file's metadata), and
+openpi's outputs on fixed inputs: the training forward's velocity and loss at a given (noise, t), the prefix K/V of
+every layer, and sample_actions with fixed noise. The weights are loaded through our own loader, by real names.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from acot.config import GemmaConfig, TrajectoryConfig, VisionConfig, make_config
+from acot.models import ACoTPolicy
+from acot.models.weights import load_pretrained
+from acot.types import ActionTargets, Observation
+
+FIXTURE = Path(__file__).parents[1] / "fixtures" / "openpi_pi05_tiny"
+TOL = {"atol": 1e-5, "rtol": 1e-5}
+
+
+def fixture_config(meta: dict):
+    """make_config("pi05", "tiny") with the fixture's overrides (the fields openpi's side was built from)."""
+    kinds = {"vision": VisionConfig, "llm": GemmaConfig, "head_expert": GemmaConfig, "head": TrajectoryConfig}
+    overrides = {}
+    for key, value in meta["overrides_of_make_config_pi05_tiny"].items():
+        overrides[key] = kinds[key](**value) if key in kinds else tuple(value) if isinstance(value, list) else value
+    return dataclasses.replace(make_config("pi05", "tiny"), **overrides)
+
+
+def load_fixture(weights: Path = FIXTURE / "model.safetensors"):
+    meta = json.loads((FIXTURE / "meta.json").read_text())
+    golden = load_file(str(FIXTURE / "golden.safetensors"))
+    policy = ACoTPolicy(fixture_config(meta)).eval()
+    report = load_pretrained(policy, weights)
+    return meta, golden, policy, report
+
+
+def observation(cfg, golden: dict) -> Observation:
+    return Observation(
+        images={k: golden[f"images.{k}"] for k in cfg.image_keys},
+        image_masks={k: golden[f"image_masks.{k}"] for k in cfg.image_keys},
+        tokens=golden["tokens"],
+        token_mask=golden["token_mask"],
+    )
+
+
+@pytest.fixture(scope="module")
+def fixture():
+    return load_fixture()
+
+
+def test_every_tensor_loads_by_openpi_name(fixture):
+    meta, _, policy, report = fixture
+    assert report.layout == "openpi_pytorch"
+    assert not report.missing and not report.mismatched and not report.unexpected and not report.initialized
+    own = policy.state_dict()
+    assert set(report.loaded) == set(own)
+    # The tied embedding is stored once, as lm_head, and aliased: it must still land in embed_tokens.
+    lm_head = load_file(str(FIXTURE / "model.safetensors"))["paligemma_with_expert.paligemma.lm_head.weight"]
+    torch.testing.assert_close(own["backbone.paligemma.language_model.embed_tokens.weight"], lm_head, rtol=0, atol=0)
+
+
+def test_prefix_cache_matches_openpi(fixture):
+    _, golden, policy, _ = fixture
+    with torch.no_grad():
+        cache = policy.backbone(observation(policy.cfg, golden))
+    assert not cache.mask.all()  # the fixture has padded tokens and an absent camera
+    # All tokens, padded ones included: the official IAR reads every prefix token's K/V, so the padded tokens'
+    # (openpi: positions that repeat the last valid one, an all-masked attention row) must match too.
+    for i in range(cache.num_layers):
+        for name, ours in (("keys", cache.keys[i]), ("values", cache.values[i])):
+            theirs = golden[f"prefix_{name}.{i}"]
+            assert ours.shape == theirs.shape, name
+            torch.testing.assert_close(ours, theirs, **TOL, msg=f"layer {i} {name}")
+
+
+def test_velocity_matches_openpi_training_forward(fixture):
+    _, golden, policy, _ = fixture
+    with torch.no_grad():
+        cache = policy.backbone(observation(policy.cfg, golden))
+        v_t = policy.head(golden["x_t"], golden["time"], cache)
+    torch.testing.assert_close(v_t, golden["v_t"], **TOL)
+
+
+def test_loss_matches_openpi(fixture):
+    _, golden, policy, _ = fixture
+    actions = golden["actions"]
+    targets = ActionTargets(actions=actions, actions_valid=torch.ones(actions.shape[:2], dtype=torch.bool))
+    with torch.no_grad():
+        losses = policy.compute_loss(
+            observation(policy.cfg, golden), targets, noise=golden["noise"], time=golden["time"]
+        )
+    torch.testing.assert_close(losses["loss_head"], golden["loss"].mean(), **TOL)
+
+
+def openpi_euler(velocity, x: torch.Tensor, num_steps: int) -> torch.Tensor:
+    """openpi's sampling loop (pi0_pytorch.py sample_actions): t starts at 1.0 and accumulates dt = -1/num_steps
+    in float32, so from the third step on its t is a few ulp below i/num_steps (0.79999995 for 0.8)."""
+    dt = torch.tensor(-1.0 / num_steps, dtype=torch.float32)
+    t = torch.tensor(1.0, dtype=torch.float32)
+    while t >= -dt / 2:
+        x = x + dt * velocity(x, t.expand(x.shape[0]))
+        t = t + dt
+    return x
+
+
+def test_denoising_matches_openpi_on_its_time_schedule(fixture):
+    meta, golden, policy, _ = fixture
+    with torch.no_grad():
+        cache = policy.backbone(observation(policy.cfg, golden))
+        actions = openpi_euler(lambda x, t: policy.head(x, t, cache), golden["sample_noise"], meta["num_steps"])
+    torch.testing.assert_close(actions, golden["sample_actions"], **TOL)
+
+
+def test_sample_actions_matches_openpi(fixture):
+    meta, golden, policy, _ = fixture
+    out = policy.sample_actions(
+        observation(policy.cfg, golden), noise=golden["sample_noise"], num_steps=meta["num_steps"]
+    )
+    torch.testing.assert_close(out["actions"], golden["sample_actions"], **TOL)
