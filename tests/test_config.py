@@ -3,7 +3,7 @@ import json
 
 import pytest
 
-from acot.config import PRESETS, GemmaConfig, IARConfig, ModelConfig, TrajectoryConfig, make_config
+from acot.config import GEMMA_150M, PRESETS, GemmaConfig, IARConfig, ModelConfig, TrajectoryConfig, make_config
 from acot.sizes import PAPER_PARAMS_B, parameter_counts
 
 
@@ -20,8 +20,16 @@ def test_module_switches_of_the_main_presets():
     assert flags == {"pi05": (False, False), "acot_ear": (True, False), "acot_iar": (False, True), "acot": (True, True)}
     paper = make_config("acot", "paper")
     assert (paper.reference.horizon, paper.reference.shift, paper.head.horizon, paper.head.shift) == (15, 2, 10, 1)
+    # The official code's numbers (acot_vla.py and its LIBERO preset).
     assert paper.iar.variant == "downsample" and paper.iar.dim == 128 and paper.iar.num_queries == 1
-    assert (paper.loss_weight_ref, paper.loss_weight_head) == (0.5, 0.5)
+    assert (paper.iar.num_heads, paper.iar.share_every, paper.iar.masked) == (8, 3, False)
+    assert make_config("acot_iar_query", "paper").iar.num_queries == 8
+    assert make_config("acot_iar_query", "paper").iar.dim == 8 * 256
+    assert (paper.agp, paper.agp_num_heads) == ("official", 4)
+    assert (paper.loss_weight_ref, paper.loss_weight_head) == (1.0, 1.0)
+    assert (GEMMA_150M.width, GEMMA_150M.mlp_dim) == (768, 3072)
+    residual = make_config("acot_residual", "paper")
+    assert (residual.agp, residual.iar.masked) == ("residual", True)
     assert make_config("pi0", "paper").time_conditioning == "concat"
     assert make_config("pi05_head600m_20steps", "paper").head.num_steps == 20
 

@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 IARVariant = Literal["query", "attention_pooling", "downsample"]
+AGPVariant = Literal["official", "residual"]
 TimeConditioning = Literal["adarms", "concat"]
 SizeName = Literal["paper", "tiny"]
 
@@ -83,8 +84,8 @@ GEMMA_2B = GemmaConfig()
 GEMMA_300M = GemmaConfig(width=1024, depth=18, mlp_dim=4096)
 # Matched-parameter baselines of the appendix: a head as large as head + EAR together (~600M).
 GEMMA_600M = GemmaConfig(width=1536, depth=18, mlp_dim=6144)
-# EAR scaling of the appendix ("via adjusting hidden size").
-GEMMA_150M = GemmaConfig(width=640, depth=18, mlp_dim=2560)
+# EAR scaling of the appendix ("via adjusting hidden size"), as the official code's gemma variants.
+GEMMA_150M = GemmaConfig(width=768, depth=18, mlp_dim=3072)
 GEMMA_250M = GemmaConfig(width=896, depth=18, mlp_dim=3584)
 GEMMA_500M = GemmaConfig(width=1408, depth=18, mlp_dim=5632)
 
@@ -96,18 +97,30 @@ TINY_EXPERT_2X = GemmaConfig(width=144, depth=4, mlp_dim=576, num_heads=4, num_k
 
 @dataclass(frozen=True)
 class IARConfig:
-    """Implicit Action Reasoner (paper Sec. 3.3, Table "KV-cache interaction strategies")."""
+    """Implicit Action Reasoner (paper Sec. 3.3, Table "KV-cache interaction strategies").
+
+    Defaults follow the official extractors (acot_vla.py): the downsample variant attends in d' = head_dim / 2
+    (128 at paper size) with the VLM's 8 heads; the query and attention-pooling variants attend in
+    num_heads * head_dim (2048); projectors are shared by groups of 3 layers.
+    """
 
     variant: IARVariant = "downsample"
-    num_queries: int = 1  # M
-    dim: int = 128  # d' of the downsample variant
+    num_queries: int = 1  # M (official: 1 for downsample, 8 for query; attention pooling has one, the mean key)
+    dim: int = 128  # attention width: d' for downsample, num_heads * head_dim for the other two
+    num_heads: int = 8
     # Layers i and j share one set of projectors when i // share_every == j // share_every (1 = no sharing).
-    share_every: int = 1
+    share_every: int = 3
+    # Official: the queries attend to every prefix token, padding and absent cameras included. True masks them.
+    masked: bool = False
 
     def __post_init__(self) -> None:
-        _positive(self, "num_queries", "dim", "share_every")
+        _positive(self, "num_queries", "dim", "num_heads", "share_every")
         if self.variant not in ("query", "attention_pooling", "downsample"):
             raise ValueError(f"IARConfig.variant={self.variant!r}: choose 'query', 'attention_pooling' or 'downsample'")
+        if self.dim % self.num_heads:
+            raise ValueError(f"IARConfig.dim={self.dim} must be divisible by num_heads={self.num_heads}")
+        if self.variant == "attention_pooling" and self.num_queries != 1:
+            raise ValueError("IARConfig.num_queries must be 1 for attention_pooling (its query is the mean key)")
 
 
 @dataclass(frozen=True)
@@ -141,14 +154,21 @@ class ModelConfig:
     # "adarms": pi0.5 (time through adaptive RMSNorm, state as prompt text); "concat": pi0 (action+time MLP,
     # continuous state token).
     time_conditioning: TimeConditioning = "adarms"
+    # "official": acot_vla.py's UnifiedAttentionModules (cross-attention, Linear([a; S]) per guidance, self-attention
+    # fusion; no norm, residual or positions). "residual": this project's pre-norm residual blocks with RoPE on
+    # frame time in the explicit cross-attention and masked padding.
+    agp: AGPVariant = "official"
     image_keys: tuple[str, ...] = ("base_0_rgb", "left_wrist_0_rgb", "right_wrist_0_rgb")
     action_dim: int = 32
     state_dim: int = 32
     max_token_len: int = 200
-    agp_num_heads: int = 8
-    loss_weight_ref: float = 0.5  # lambda_1
-    loss_weight_head: float = 0.5  # lambda_2
-    freeze_llm: bool = False
+    agp_num_heads: int = 4  # the official UnifiedAttentionModules use 4
+    # The official compute_loss returns L_ref + L_head (its comment says 0.5 / 0.5, the paper's lambdas; the same
+    # up to the learning rate).
+    loss_weight_ref: float = 1.0  # lambda_1
+    loss_weight_head: float = 1.0  # lambda_2
+    freeze_llm: bool = False  # the Gemma LLM of the VLM (not SigLIP or its projector, not the experts)
+    freeze_llm_embedder: bool = True  # with freeze_llm: the token embedding too (official default)
 
     def __post_init__(self) -> None:
         _positive(self, "action_dim", "state_dim", "max_token_len", "agp_num_heads")
@@ -168,6 +188,12 @@ class ModelConfig:
                         f"ModelConfig.{name}.{attr}={getattr(expert, attr)} must equal llm.{attr}="
                         f"{getattr(self.llm, attr)}: expert layer i attends to the cached keys/values of VLM layer i"
                     )
+        if self.agp not in ("official", "residual"):
+            raise ValueError(f"ModelConfig.agp={self.agp!r}: choose 'official' or 'residual'")
+        if self.iar is not None and self.llm.depth % self.iar.share_every:
+            raise ValueError(
+                f"iar.share_every={self.iar.share_every} must divide llm.depth={self.llm.depth} (projector groups)"
+            )
         if self.uses_agp and self.head_expert.width % self.agp_num_heads:
             raise ValueError(
                 f"head_expert.width={self.head_expert.width} must be divisible by agp_num_heads={self.agp_num_heads}"
@@ -251,13 +277,18 @@ def _base(size: SizeName) -> ModelConfig:
             action_dim=8,
             state_dim=8,
             max_token_len=32,
-            agp_num_heads=4,
         )
     raise ValueError(f"unknown size {size!r}: choose 'paper' or 'tiny'")
 
 
 def _iar(size: SizeName, variant: IARVariant = "downsample") -> IARConfig:
-    return IARConfig(variant=variant, dim=128 if size == "paper" else 16)
+    """The official extractor of each variant, at the VLM geometry of the size."""
+    llm = GEMMA_2B if size == "paper" else TINY_LLM
+    share = 3 if size == "paper" else 2  # the tiny LLM's 4 layers: two groups of 2
+    if variant == "downsample":
+        return IARConfig(variant, num_queries=1, dim=llm.head_dim // 2, num_heads=llm.num_heads, share_every=share)
+    queries = 8 if variant == "query" else 1
+    return IARConfig(variant, queries, dim=llm.num_heads * llm.head_dim, num_heads=llm.num_heads, share_every=share)
 
 
 def _expert_2x(size: SizeName) -> GemmaConfig:
@@ -266,6 +297,12 @@ def _expert_2x(size: SizeName) -> GemmaConfig:
 
 def _replace(cfg: ModelConfig, **changes) -> ModelConfig:
     return dataclasses.replace(cfg, **changes)
+
+
+def _residual(cfg: ModelConfig, s: SizeName) -> ModelConfig:
+    """This project's own AGP and IAR choices: residual pre-norm AGP with frame-time RoPE, masked IAR."""
+    iar = None if cfg.iar is None else dataclasses.replace(cfg.iar, masked=True)
+    return _replace(cfg, agp="residual", agp_num_heads=8 if s == "paper" else 4, iar=iar)
 
 
 def _pi05(s: SizeName) -> ModelConfig:
@@ -313,6 +350,15 @@ PRESETS: dict[str, tuple[str, Callable[[SizeName], ModelConfig]]] = {
         lambda s: _pi05_head600m(s, steps=20),
     ),
     "acot_ear_5steps": ("EAR with 5+5 denoising steps (appendix #3, the budget of #1)", _acot_ear_5steps),
+    "acot_residual": (
+        "ACoT with this project's AGP (pre-norm residual blocks, frame-time RoPE) and masked IAR",
+        lambda s: _residual(_base(s), s),
+    ),
+    "acot_ear_residual": ("EAR-only with this project's residual AGP", lambda s: _residual(_acot_ear(s), s)),
+    "acot_iar_residual": (
+        "IAR-only with this project's residual AGP, masked IAR",
+        lambda s: _residual(_acot_iar(s), s),
+    ),
 }
 
 

@@ -20,9 +20,13 @@ def joint_forward(policy, obs, denoiser, x_t, t, *, valid=None, state=None, guid
     h_pre, pre_mask = policy.backbone.embed(obs)
     h_suf, suf_mask, cond = denoiser.embed_suffix(x_t, t, valid=valid, state=state, guide=guide)
     b, p, s = h_pre.shape[0], h_pre.shape[1], h_suf.shape[1]
-    pos_pre = rope_tables((pre_mask.long().cumsum(1) - 1).clamp_min(0), g.head_dim)
+    pos_pre = rope_tables(pre_mask.long().cumsum(1) - 1, g.head_dim)
     pos_suf = rope_tables(pre_mask.long().sum(1, keepdim=True) + torch.arange(s)[None], g.head_dim)
-    top = torch.cat([pre_mask[:, None, :].expand(b, p, p), torch.zeros(b, p, s, dtype=torch.bool)], dim=2)
+    # openpi's prefix pass: a padded prefix token's row is all masked, i.e. a uniform average over the prefix
+    # (here: a zero query over all prefix keys).
+    pad_row = ~pre_mask[:, :, None]
+    top = torch.cat([pre_mask[:, None, :].expand(b, p, p) | pad_row, torch.zeros(b, p, s, dtype=torch.bool)], dim=2)
+    q_scale = torch.cat([pre_mask, torch.ones(b, s, dtype=torch.bool)], dim=1)[:, None, :, None].float()
     bottom = torch.cat([pre_mask[:, None, :].expand(b, s, p), suf_mask], dim=2)
     mask = torch.cat([top, bottom], dim=1)[:, None]
     keys, values = [], []
@@ -40,7 +44,7 @@ def joint_forward(policy, obs, denoiser, x_t, t, *, valid=None, state=None, guid
                 rope(split_heads(e.q_proj(xs), g.num_heads), pos_suf),
             ],
             dim=2,
-        )
+        ) * q_scale
         k = torch.cat([kp, rope(split_heads(e.k_proj(xs), g.num_kv_heads), pos_suf)], dim=2)
         v = torch.cat([vp, split_heads(e.v_proj(xs), g.num_kv_heads)], dim=2)
         out = attention(q, k, v, mask)

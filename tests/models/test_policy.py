@@ -133,12 +133,12 @@ def test_teacher_forcing_in_training_sampled_reference_at_inference(preset, monk
     shifted = dataclasses.replace(targets, reference=targets.reference + 0.5)
     other = policy.compute_loss(obs, shifted, noise=noise, ref_noise=ref_noise, time=t)
     assert not torch.allclose(losses["loss_head"], other["loss_head"])
-    # ... and none of its gradient reaches the EAR's denoiser (it only trains on its own loss).
+    # ... and its gradient reaches the EAR only through the EAR's action_in_proj, which embeds Z_ex (official).
     policy.zero_grad()
     losses["loss_head"].backward()
-    ear_grads = [p.grad for p in policy.ear.denoiser.parameters() if p.grad is not None]
-    assert all(torch.count_nonzero(g) == 0 for g in ear_grads)
-    assert policy.ear.ref_proj_in.weight.grad is not None and policy.ear.ref_proj_in.weight.grad.abs().sum() > 0
+    ear_grads = {n: p.grad for n, p in policy.ear.denoiser.named_parameters() if p.grad is not None}
+    assert all(torch.count_nonzero(g) == 0 for n, g in ear_grads.items() if not n.startswith("action_in_proj."))
+    assert ear_grads["action_in_proj.weight"].abs().sum() > 0
 
     seen.clear()
     out = policy.sample_actions(obs, noise=noise, ref_noise=ref_noise)
@@ -218,8 +218,10 @@ def test_pi0_requires_state():
         policy.sample_actions(dataclasses.replace(obs, state=None))
 
 
-def test_absent_camera_is_masked_out():
-    cfg, policy, obs = build("acot")
+@pytest.mark.parametrize("preset", ["acot_residual", "acot"])
+def test_absent_camera_is_masked_out(preset):
+    """Masked camera tokens reach nothing, except the official IAR, which attends to every prefix token."""
+    cfg, policy, obs = build(preset)
     noise, ref_noise = fixed_noise(cfg, 2)
     masks = {**obs.image_masks, "wrist_0_rgb": torch.tensor([False, True])}
     absent = dataclasses.replace(obs, image_masks=masks)
@@ -228,7 +230,10 @@ def test_absent_camera_is_masked_out():
     )
     a = policy.sample_actions(absent, noise=noise, ref_noise=ref_noise)["actions"]
     b = policy.sample_actions(scrambled, noise=noise, ref_noise=ref_noise)["actions"]
-    torch.testing.assert_close(a[0], b[0], rtol=1e-5, atol=1e-5)  # sample 0 cannot see that camera
+    if cfg.iar.masked:
+        torch.testing.assert_close(a[0], b[0], rtol=1e-5, atol=1e-5)  # sample 0 cannot see that camera
+    else:
+        assert not torch.allclose(a[0], b[0])
     assert not torch.allclose(a[1], b[1])
 
 
@@ -238,3 +243,46 @@ def test_freeze_llm_flag():
     assert not any(p.requires_grad for p in policy.backbone.language_model.parameters())
     assert all(p.requires_grad for p in policy.backbone.paligemma.vision_tower.parameters())
     assert all(p.requires_grad for p in policy.head.parameters())
+
+
+@pytest.mark.parametrize("preset", ["acot", "acot_iar_query", "acot_iar_attention_pooling"])
+def test_iar_feature_i_reads_vlm_layer_i_only(preset):
+    """Z_im[:, i] is a function of layer i's K/V alone (the official extractors loop l over the layers)."""
+    cfg, policy, obs = build(preset)
+    with torch.no_grad():
+        cache = policy.backbone(obs)
+        base = policy.iar(cache)
+        for i in range(cfg.llm.depth):
+            keys = list(cache.keys)
+            keys[i] = keys[i] + torch.randn_like(keys[i])
+            moved = policy.iar(dataclasses.replace(cache, keys=tuple(keys)))
+            changed = [j for j in range(cfg.llm.depth) if not torch.allclose(moved[:, j], base[:, j])]
+            assert changed == [i], f"perturbing VLM layer {i} changed IAR features {changed}"
+
+
+def test_iar_projectors_are_shared_by_groups_of_layers():
+    cfg, policy, _ = build("acot")
+    share, depth = cfg.iar.share_every, cfg.llm.depth
+    assert len(policy.iar.q_proj) == len(policy.iar.out_proj) == depth // share
+    assert len(policy.iar.query_params) == depth
+    assert policy.iar.group_of_layer.tolist() == [i // share for i in range(depth)]
+
+
+@pytest.mark.parametrize("preset", ["acot_ear", "acot"])
+def test_ear_and_head_share_one_time_per_sample(preset, monkeypatch):
+    """As the official compute_loss: one t ~ Beta per sample drives both flow-matching losses."""
+    cfg, policy, obs = build(preset)
+    seen = {}
+
+    def recording(name, forward):
+        def wrapped(x_t, t, *args, **kwargs):
+            seen[name] = t.clone()
+            return forward(x_t, t, *args, **kwargs)
+
+        return wrapped
+
+    for name, module in (("ear", policy.ear.denoiser), ("head", policy.head)):
+        monkeypatch.setattr(module, "forward", recording(name, module.forward))
+    policy.compute_loss(obs, targets_for(obs, cfg), generator=torch.Generator().manual_seed(5))
+    assert set(seen) == {"ear", "head"}
+    torch.testing.assert_close(seen["ear"], seen["head"], rtol=0, atol=0)

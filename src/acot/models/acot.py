@@ -3,10 +3,11 @@
     compute_loss(obs, targets)  -> {"loss", "loss_head", "loss_ref"}     (paper Eq. total loss)
     sample_actions(obs)         -> {"actions", "coarse_actions"}
 
-Training: one prefix pass; one shared t per sample for the EAR and the head; the EAR is trained by flow matching
-on the reference chunk; Z_ex is computed from the ground-truth reference (teacher forcing), so no gradient of
-the head loss reaches the EAR's denoiser. Inference: one prefix pass reused by every denoising step; the EAR
-integrates its reference, which is embedded once; the IAR features are computed once; the head integrates.
+Training: one prefix pass; one shared t per sample for the EAR and the head (as the official code); the EAR is
+trained by flow matching on the reference chunk; Z_ex is the EAR's action_in_proj of the ground-truth reference
+(teacher forcing), so the head loss reaches the EAR through that projection only.
+Inference: one prefix pass reused by every denoising step; the EAR integrates its reference, which is embedded
+once; the IAR features are computed once; the head integrates.
 With EAR and IAR both off this is pi0.5 (or pi0), and the loss is the head loss alone.
 """
 
@@ -18,7 +19,7 @@ import torch
 from torch import nn
 
 from acot.config import ModelConfig
-from acot.models.agp import ActionGuidedPrediction
+from acot.models.agp import make_agp
 from acot.models.backbone import PrefixCache, VLMBackbone
 from acot.models.ear import ExplicitActionReasoner
 from acot.models.expert import FlowDenoiser, Guide
@@ -35,7 +36,7 @@ class ACoTPolicy(nn.Module):
         self.head = FlowDenoiser(cfg, cfg.head_expert)
         self.ear = ExplicitActionReasoner(cfg) if cfg.use_ear else None
         self.iar = ImplicitActionReasoner(cfg) if cfg.use_iar else None
-        self.agp = ActionGuidedPrediction(cfg) if cfg.uses_agp else None
+        self.agp = make_agp(cfg) if cfg.uses_agp else None
 
     # ------------------------------------------------------------------------------------------------ helpers
     def _guide(

@@ -79,17 +79,34 @@ def text_embeddings(embed_tokens: nn.Embedding, tokens: torch.Tensor) -> torch.T
     return emb * torch.tensor(math.sqrt(embed_tokens.embedding_dim), dtype=emb.dtype)
 
 
-def prefix_layer(layer: nn.Module, g, h: torch.Tensor, positions, attn_mask: torch.Tensor, last: bool):
-    """One Gemma decoder layer over the prefix "b p d"; -> (h, K "b kv p dh" after RoPE, V "b kv p dh")."""
+def prefix_layer(layer: nn.Module, g, h: torch.Tensor, positions, attn_mask: torch.Tensor, query_valid, last: bool):
+    """One Gemma decoder layer over the prefix "b p d"; -> (h, K "b kv p dh" after RoPE, V "b kv p dh").
+
+    attn_mask "b 1 p p" and query_valid "b 1 p 1" come from `prefix_masks`."""
     x = layer.input_layernorm(h)
     sa = layer.self_attn
     k = rope(split_heads(sa.k_proj(x), g.num_kv_heads), positions)
     v = split_heads(sa.v_proj(x), g.num_kv_heads)
     if last:
         return h, k, v
-    q = rope(split_heads(sa.q_proj(x), g.num_heads), positions)
+    q = rope(split_heads(sa.q_proj(x), g.num_heads), positions) * query_valid
     h = h + sa.o_proj(merge_heads(attention(q, k, v, attn_mask)))
     return h + layer.mlp(layer.post_attention_layernorm(h)), k, v
+
+
+def prefix_masks(mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Valid tokens "b p" -> (RoPE positions "b p", attention mask "b 1 p p", query scale "b 1 p 1").
+
+    As openpi (JAX and PyTorch): positions count valid tokens from 0 (a padded token repeats its predecessor's;
+    leading padding sits at -1); a valid token attends bidirectionally to the valid ones; a padded token's row
+    is masked out entirely, which openpi's softmax over uniformly -2.4e38 logits turns into a uniform average
+    over all tokens. Zeroing its query over an all-true row gives that same average. Only the padded tokens'
+    own K/V depend on it, and those matter where something reads them unmasked (the official IAR).
+    """
+    positions = mask.long().cumsum(dim=1) - 1
+    rows = mask[:, None, :, None]
+    attn_mask = (rows & mask[:, None, None, :]) | ~rows
+    return positions, attn_mask, rows.to(torch.float32)
 
 
 class VLMBackbone(nn.Module):
@@ -103,8 +120,9 @@ class VLMBackbone(nn.Module):
         last = lm.layers[-1]
         for unused in (lm.norm, last.self_attn.q_proj, last.self_attn.o_proj, last.post_attention_layernorm, last.mlp):
             unused.requires_grad_(False)
-        if cfg.freeze_llm:
-            self.paligemma.language_model.requires_grad_(False)
+        if cfg.freeze_llm:  # as the official freeze filter: the LLM, and its embedder unless told otherwise
+            lm.requires_grad_(False)
+            lm.embed_tokens.requires_grad_(not cfg.freeze_llm_embedder)
         # Each decoder layer runs `prefix_layer` as its forward: calls then go through nn.Module.__call__, where
         # FSDP2 unshards a layer's parameters and gradient checkpointing wraps it, with parameter names unchanged.
         for layer in lm.layers:
@@ -147,13 +165,14 @@ class VLMBackbone(nn.Module):
 
     def forward(self, obs: Observation) -> PrefixCache:
         h, mask = self.embed(obs)
-        positions = rope_tables((mask.long().cumsum(dim=1) - 1).clamp_min(0), self.cfg.llm.head_dim)
-        attn_mask = mask[:, None, None, :]  # bidirectional over valid keys
+        positions, attn_mask, query_valid = prefix_masks(mask)
+        positions = rope_tables(positions, self.cfg.llm.head_dim)
+        query_valid = query_valid.to(h.dtype)
         keys, values = [], []
         layers = self.language_model.layers
         for i, layer in enumerate(layers):
             last = i == len(layers) - 1  # the final layer's outputs feed nothing: only its K/V are computed
-            h, k, v = layer(h, positions, attn_mask, last)
+            h, k, v = layer(h, positions, attn_mask, query_valid, last)
             keys.append(k)
             values.append(v)
         return PrefixCache(tuple(keys), tuple(values), mask, mask.long().sum(dim=1))

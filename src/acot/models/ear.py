@@ -2,13 +2,14 @@
 
 The EAR is its own action expert (`FlowDenoiser`) over the reference chunk (H_ref steps, shift s_ref), reading
 the same prefix cache as the head. Its reference - the ground truth under teacher forcing in training, its own
-sample at inference - is embedded by an MLP projector into Z_ex ("b r d_head"), the explicit guidance of AGP.
+sample at inference - is embedded into Z_ex ("b r d_ear"), the explicit guidance of AGP, by the EAR's own
+`action_in_proj`, as the official code does (`coarse_action_in_proj`; loaded from pi0.5's, and trained by the
+head loss as well as the reference loss).
 """
 
 from __future__ import annotations
 
 import torch
-import torch.nn.functional as F
 from torch import nn
 
 from acot.config import ModelConfig
@@ -22,9 +23,6 @@ class ExplicitActionReasoner(nn.Module):
         if cfg.ear_expert is None:
             raise ValueError("ExplicitActionReasoner needs cfg.ear_expert")
         self.denoiser = FlowDenoiser(cfg, cfg.ear_expert)
-        w = cfg.head_expert.width
-        self.ref_proj_in = nn.Linear(cfg.action_dim, w)
-        self.ref_proj_out = nn.Linear(w, w)
 
     def velocity(
         self,
@@ -39,6 +37,6 @@ class ExplicitActionReasoner(nn.Module):
         return self.denoiser(x_t, t, cache, valid=valid, state=state)
 
     def embed(self, reference: torch.Tensor) -> torch.Tensor:
-        """Reference trajectory "b r a" -> Z_ex "b r d_head"."""
-        dtype = self.ref_proj_in.weight.dtype
-        return self.ref_proj_out(F.silu(self.ref_proj_in(reference.to(dtype))))
+        """Reference trajectory "b r a" -> Z_ex "b r d_ear"."""
+        proj = self.denoiser.action_in_proj
+        return proj(reference.to(proj.weight.dtype))

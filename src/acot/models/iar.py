@@ -1,14 +1,17 @@
 """Implicit Action Reasoner (paper Sec. 3.3): latent action priors pulled out of every VLM layer's K/V cache.
 
-For VLM layer i: a learnable query Q_i ("M x d"), cross-attention over that layer's cached keys/values, average
-pooling over the M queries, then an MLP -> z_i; Z_im stacks the n layers ("b n d_head"). Three interaction
-strategies (paper Table "KV-cache interaction strategies"):
-    downsample         Q_i W_Q, K_i W_K, V_i W_V all projected to d' (=128) before attending (the paper's default)
-    query              learnable queries attend to the original keys/values (in key space, dim k*e)
-    attention_pooling  no learnable query: the query is the mean of layer i's valid keys
-All layers run as one batched einsum (layer is a leading axis), which keeps the IAR's latency a few ops.
-Layers i and j share projectors (W_Q, W_K, W_V and the MLP) when i // share_every == j // share_every; the
-queries Q_i are always per layer.
+For VLM layer i, as the official extractors (acot_vla.py) compute it:
+
+    Q_i   = query_params[i]  ("M x c", learnable)  or  mean_p K_i  (attention pooling, "1 x c")
+    a_i   = softmax((Q_i W_q)(K_i W_k)^T / sqrt(e)) (V_i W_v)     per head, h heads of e = dim / h
+    z_i   = out_proj(mean over the M queries of a_i)               "d_head"
+
+with K_i / V_i layer i's cached keys (after RoPE) and values, c = num_kv_heads * head_dim (the head_dim 256 of
+pi0.5's single KV head). Z_im stacks the n layers: "b n d_head". The variants differ in Q and in the attention
+width `dim` (official: d' = head_dim / 2 = 128 for downsample, 8 x 256 for query and attention pooling).
+W_q, W_k, W_v and out_proj (Linears with bias) are shared by groups of `share_every` consecutive layers;
+the queries are per layer. The official code attends to every prefix token, padding included (`masked`
+turns masking on). All layers run as one batched einsum, which keeps the IAR's latency a few ops.
 """
 
 from __future__ import annotations
@@ -16,15 +19,21 @@ from __future__ import annotations
 import math
 
 import torch
-import torch.nn.functional as F
 from torch import nn
 
 from acot.config import ModelConfig
 from acot.models.backbone import PrefixCache
 
 
-def _param(*shape: int, fan_in: int) -> nn.Parameter:
-    return nn.Parameter(torch.randn(*shape) / math.sqrt(fan_in))
+def _linears(n: int, fan_in: int, fan_out: int) -> nn.ModuleList:
+    return nn.ModuleList(nn.Linear(fan_in, fan_out) for _ in range(n))
+
+
+def _stacked(linears: nn.ModuleList, group: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-layer (weight "n in out", bias "n out") from the per-group Linears."""
+    w = torch.stack([lin.weight for lin in linears]).transpose(1, 2)
+    b = torch.stack([lin.bias for lin in linears])
+    return w[group], b[group]
 
 
 class ImplicitActionReasoner(nn.Module):
@@ -33,51 +42,55 @@ class ImplicitActionReasoner(nn.Module):
         if cfg.iar is None:
             raise ValueError("ImplicitActionReasoner needs cfg.iar")
         iar, llm = cfg.iar, cfg.llm
-        self.variant = iar.variant
+        self.variant, self.masked, self.num_heads = iar.variant, iar.masked, iar.num_heads
         self.num_layers = llm.depth
-        groups = -(-llm.depth // iar.share_every)
+        groups = llm.depth // iar.share_every
         self.register_buffer("group_of_layer", torch.arange(llm.depth) // iar.share_every, persistent=False)
-        kv = llm.kv_dim
-        out = cfg.head_expert.width
-        if iar.variant == "downsample":
-            self.query = _param(llm.depth, iar.num_queries, llm.width, fan_in=1)  # Q_i in R^{M x d}
-            self.w_q = _param(groups, llm.width, iar.dim, fan_in=llm.width)
-            self.w_k = _param(groups, kv, iar.dim, fan_in=kv)
-            self.w_v = _param(groups, kv, iar.dim, fan_in=kv)
-            feat = iar.dim
-        else:
-            if iar.variant == "query":
-                self.query = _param(llm.depth, iar.num_queries, kv, fan_in=1)
-            feat = kv
-        # MLP projector feat -> feat -> d_head, per group.
-        self.mlp_w1 = _param(groups, feat, feat, fan_in=feat)
-        self.mlp_b1 = nn.Parameter(torch.zeros(groups, feat))
-        self.mlp_w2 = _param(groups, feat, out, fan_in=feat)
-        self.mlp_b2 = nn.Parameter(torch.zeros(groups, out))
+        c = llm.kv_dim
+        if iar.variant != "attention_pooling":
+            # Official init: standard normal queries (jax.random.normal).
+            self.query_params = nn.ParameterList(
+                nn.Parameter(torch.randn(iar.num_queries, c)) for _ in range(llm.depth)
+            )
+        self.q_proj = _linears(groups, c, iar.dim)
+        self.k_proj = _linears(groups, c, iar.dim)
+        self.v_proj = _linears(groups, c, iar.dim)
+        self.out_proj = _linears(groups, iar.dim, cfg.head_expert.width)
 
     def forward(self, cache: PrefixCache) -> torch.Tensor:
         """Prefix cache -> Z_im "b n d_head"."""
         if cache.num_layers != self.num_layers:
             raise ValueError(f"prefix cache has {cache.num_layers} layers, the IAR expects {self.num_layers}")
-        dtype = self.mlp_w1.dtype
-        keys = torch.stack(cache.keys).transpose(2, 3).flatten(3).to(dtype)  # "n b p (k e)"
+        grp = self.group_of_layer
+        dtype = self.q_proj[0].weight.dtype
+        keys = torch.stack(cache.keys).transpose(2, 3).flatten(3).to(dtype)  # "n b p c"
         values = torch.stack(cache.values).transpose(2, 3).flatten(3).to(dtype)
         n, b = keys.shape[:2]
-        grp = self.group_of_layer
-        mask = cache.mask[None, :, None, :]  # "1 b 1 p"
-        if self.variant == "downsample":
-            k = torch.einsum("nbpc,ncd->nbpd", keys, self.w_k[grp])
-            v = torch.einsum("nbpc,ncd->nbpd", values, self.w_v[grp])
-            q = torch.einsum("nmc,ncd->nmd", self.query, self.w_q[grp])
-            q = q[:, None].expand(n, b, *q.shape[1:])
-        elif self.variant == "query":
-            k, v = keys, values
-            q = self.query[:, None].expand(n, b, *self.query.shape[1:])
-        else:  # attention_pooling
-            k, v = keys, values
-            w = cache.mask.to(dtype)[None, :, :, None]
-            q = (keys * w).sum(2, keepdim=True) / w.sum(2, keepdim=True).clamp_min(1.0)  # "n b 1 c"
-        pooled = F.scaled_dot_product_attention(q, k, v, attn_mask=mask).mean(dim=2)  # "n b feat"
-        h = F.gelu(torch.einsum("nbf,nfg->nbg", pooled, self.mlp_w1[grp]) + self.mlp_b1[grp, None])
-        z = torch.einsum("nbf,nfo->nbo", h, self.mlp_w2[grp]) + self.mlp_b2[grp, None]
+        valid = cache.mask[None, :, :, None].to(dtype)  # "1 b p 1"
+        if self.variant == "attention_pooling":
+            if self.masked:
+                q_in = (keys * valid).sum(2, keepdim=True) / valid.sum(2, keepdim=True).clamp_min(1.0)
+            else:
+                q_in = keys.mean(dim=2, keepdim=True)  # "n b 1 c"
+        else:
+            q_in = torch.stack(list(self.query_params))[:, None].expand(n, b, -1, -1)  # "n b m c"
+        wq, bq = _stacked(self.q_proj, grp)
+        wk, bk = _stacked(self.k_proj, grp)
+        wv, bv = _stacked(self.v_proj, grp)
+        q = self._heads(torch.einsum("nbmc,ncd->nbmd", q_in, wq) + bq[:, None, None])  # "n b h m e"
+        k = self._heads(torch.einsum("nbpc,ncd->nbpd", keys, wk) + bk[:, None, None])
+        v = self._heads(torch.einsum("nbpc,ncd->nbpd", values, wv) + bv[:, None, None])
+        logits = torch.einsum("nbhme,nbhpe->nbhmp", q, k) / math.sqrt(q.shape[-1])
+        if self.masked:
+            logits = logits.masked_fill(~cache.mask[None, :, None, None, :], torch.finfo(logits.dtype).min)
+        pooled = torch.einsum("nbhmp,nbhpe->nbhme", logits.softmax(dim=-1), v).mean(dim=3)  # "n b h e"
+        # The official query and downsample extractors flatten the heads as "(e h)" before out_proj (a transpose
+        # before the reshape), attention pooling as "(h e)"; the order matters for their weights.
+        pooled = pooled.flatten(2) if self.variant == "attention_pooling" else pooled.transpose(2, 3).flatten(2)
+        wo, bo = _stacked(self.out_proj, grp)
+        z = torch.einsum("nbd,ndo->nbo", pooled, wo) + bo[:, None]
         return z.transpose(0, 1)  # "b n d_head"
+
+    def _heads(self, x: torch.Tensor) -> torch.Tensor:
+        """ "n b s (h e)" -> "n b h s e"."""
+        return x.unflatten(-1, (self.num_heads, -1)).transpose(2, 3)
