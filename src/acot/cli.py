@@ -58,19 +58,24 @@ def stats(
     state_key: str = "observation.state",
     action_key: str = "action",
     delta_mask: tuple[bool, ...] = (),
-    norm_mode: Literal["mean_std", "quantile"] = "quantile",
+    norm_mode: Literal["mean_std", "quantile"] | None = None,
+    pad_steps: Literal["repeat", "mask"] = "repeat",
     output: str = "",
 ) -> None:
-    """Normalization statistics of a LeRobot dataset (state, and actions after the delta transform) as JSON.
+    """Normalization statistics of a LeRobot dataset (state; actions after the delta transform; the EAR reference
+    chunk under "coarse_actions") as JSON, with mean/std and quantiles.
 
-    Written to OUTPUT, by default <root>/meta/acot_norm_stats.json; `acot train` reads them from there.
+    Written to OUTPUT, by default <root>/meta/acot_norm_stats.json; `acot train` reads them from there and
+    normalizes in its own --data.norm-mode (default: z-score for ACoT models as the official code, quantiles for
+    pi0.5). PAD_STEPS must match training's --data.pad-steps.
     """
     from pathlib import Path
 
     from acot.config import make_config
     from acot.data.dataset import DataConfig, compute_stats, default_stats_path
 
-    data = DataConfig(root=root, state_key=state_key, action_key=action_key, delta_mask=delta_mask, norm_mode=norm_mode)
+    data = DataConfig(root=root, state_key=state_key, action_key=action_key, delta_mask=delta_mask,
+                      norm_mode=norm_mode, pad_steps=pad_steps)  # fmt: skip
     normalizer = compute_stats(data, make_config(model, size))
     path = Path(output) if output else default_stats_path(root)
     normalizer.save(path)

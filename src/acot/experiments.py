@@ -56,11 +56,14 @@ def ensure_dataset(root: Path, tasks: tuple[str, ...], episodes: int, workers: i
     """Collect (resumable) and compute statistics unless already there."""
     from acot.config import make_config
     from acot.data.dataset import DataConfig, compute_stats, default_stats_path
+    from acot.data.transforms import REFERENCE_STATS_KEY, Normalizer
     from acot.sim.collect import CollectConfig, collect
 
     if not (root / "meta" / "info.json").is_file():
         collect(CollectConfig(out=str(root), tasks=tasks, episodes=episodes, workers=workers), progress=progress)
-    if not default_stats_path(root).is_file():
+    stats = default_stats_path(root)
+    # Statistics written before the reference had its own are replaced (the dataset itself is unchanged).
+    if not stats.is_file() or REFERENCE_STATS_KEY not in Normalizer.load(stats).stats:
         compute_stats(DataConfig(root=str(root)), make_config("acot", "tiny")).save(default_stats_path(root))
     return root
 

@@ -71,8 +71,9 @@ class CheckpointPolicy:
         if self.spec["tokenizer"] and (self.path / "tokenizer.json").is_file():  # an export carries its tokenizer
             self.spec = {**self.spec, "tokenizer": str(self.path)}
         s = self.spec
+        # Checkpoints from before prompt styles were recorded were trained on the legacy (lower-cased) prompts.
         self.inputs = InputTransform(self.cfg, self.normalizer, s["cameras"], s["state_key"], s["use_state"],
-                                     s["tokenizer"])  # fmt: skip
+                                     s["tokenizer"], s.get("prompt_style", "legacy"))  # fmt: skip
         self.outputs = OutputTransform(self.normalizer, s["action_key"], tuple(s["delta_mask"]))
         self.num_steps, self.ref_num_steps = num_steps, ref_num_steps
         self.generator = torch.Generator().manual_seed(seed)
@@ -103,7 +104,7 @@ class CheckpointPolicy:
             state = frame.get(self.spec["state_key"])
             reply = {"actions": self.outputs(out["actions"][i].float().cpu().numpy(), state)}
             if out.get("coarse_actions") is not None:
-                reply["coarse_actions"] = self.outputs(out["coarse_actions"][i].float().cpu().numpy(), state)
+                reply["coarse_actions"] = self.outputs.reference(out["coarse_actions"][i].float().cpu().numpy(), state)
             reply["policy_timing"] = {"infer_ms": ms}
             replies.append(reply)
         return replies

@@ -56,7 +56,9 @@ class ActionTargets:
     """The two chunks ACoT is trained on, cut from one window of future actions (data/ does the cutting).
 
     actions:         "b t a" head chunk (H steps, every `head.shift` frames), zero-padded to the model dim
-    actions_valid:   "b t" bool, False for steps past the episode end (they never enter a loss or an attention)
+    actions_valid:   "b t" bool, False for steps past the episode end under the data's pad_steps="mask" (they then
+                     never enter a loss or an attention); all True by default (the official code supervises the
+                     repeated last frame)
     reference:       "b t a" EAR chunk (H_ref steps, every `reference.shift` frames); None for models without EAR
     reference_valid: "b t" bool
     dim_mask:        "a" or "b a" bool, True for the dims that count in the loss; None = all dims (the default, as

@@ -14,14 +14,19 @@ from acot.data.transforms import (
 )
 
 
-def test_chunks_at_episode_end_repeat_the_last_row_and_are_masked():
+def test_chunks_at_episode_end_repeat_the_last_row():
+    # The official cut: raw[:(H - 1) * s + 1:s] of a window LeRobot clamps to the episode; nothing is masked.
     rows, valid = chunk_rows(row=95, episode_end=100, horizon=10, shift=1)
+    assert rows.tolist() == [95, 96, 97, 98, 99, 99, 99, 99, 99, 99] and valid.all()
+    rows, valid = chunk_rows(row=95, episode_end=100, horizon=10, shift=1, pad_steps="mask")
     assert rows.tolist() == [95, 96, 97, 98, 99, 99, 99, 99, 99, 99]
     assert valid.tolist() == [True] * 5 + [False] * 5
-    rows, valid = chunk_rows(row=90, episode_end=100, horizon=15, shift=2)
+    rows, valid = chunk_rows(row=90, episode_end=100, horizon=15, shift=2, pad_steps="mask")
     assert rows[:5].tolist() == [90, 92, 94, 96, 98] and valid.sum() == 5
-    rows, valid = chunk_rows(row=0, episode_end=100, horizon=15, shift=2)
+    rows, valid = chunk_rows(row=0, episode_end=100, horizon=15, shift=2, pad_steps="mask")
     assert valid.all() and rows[-1] == 28
+    with pytest.raises(ValueError, match="pad_steps"):
+        chunk_rows(0, 100, 10, 1, pad_steps="zero")
 
 
 def test_delta_round_trip_keeps_grippers_absolute():
@@ -62,14 +67,16 @@ def test_resize_with_pad_keeps_aspect():
 
 
 def test_prompt_and_tokens():
-    prompt = make_prompt("Pick_up the cube", np.array([-1.0, 0.0, 0.999]))
-    assert prompt.startswith("Task: pick up the cube, State: 0 128 255;")
-    ids, mask = tokenize(ByteTokenizer(), prompt, 16, 512)
+    state = np.array([-1.2, -1.0, 0.0, 0.999])
+    assert make_prompt(" Pick_up the\ncube ", state) == "Task: Pick up the cube, State: -1 0 128 255;\nAction: "
+    assert make_prompt("Pick_up the cube", state, "legacy").startswith("Task: pick up the cube, State: 0 0 128 255;")
+    ids, mask = tokenize(ByteTokenizer(), "Pick the cube", state, 16, 512)
     assert ids.shape == (16,) and mask.all() and ids[0] == 1
-    ids, mask = tokenize(ByteTokenizer(), "hi", 8, 512)
-    assert mask.sum() == 3 and (ids[3:] == 0).all()
+    ids, mask = tokenize(ByteTokenizer(), "hi", None, 8, 512)  # pi0: BOS, "hi", then "\n" without a BOS
+    assert mask.sum() == 4 and ids[:4].tolist() == [1, ord("h") + 2, ord("i") + 2, ord("\n") + 2]
+    assert (ids[4:] == 0).all()
     with pytest.raises(ValueError, match="vocab size"):
-        tokenize(ByteTokenizer(), "hi", 8, 100)
+        tokenize(ByteTokenizer(), "hi", None, 8, 100)
 
 
 def test_local_tokenizer_json_is_used_for_prompts(tmp_path):
@@ -85,9 +92,9 @@ def test_local_tokenizer_json_is_used_for_prompts(tmp_path):
     tok.save(str(tmp_path / "tokenizer.json"))
     hf = make_tokenizer(str(tmp_path))
     assert hf.vocab_size == len(vocab)
-    ids, mask = tokenize(hf, make_prompt("Pick the cube", None), max_len=8, vocab_size=len(vocab))
-    assert ids.tolist()[:4] == [2, 4, 5, 6] and mask.sum() >= 4
+    ids, mask = tokenize(hf, "pick the cube", None, max_len=8, vocab_size=len(vocab))
+    assert ids.tolist()[:4] == [2, 4, 5, 6] and mask.sum() >= 4  # (WhitespaceSplit drops the "\n")
     with pytest.raises(ValueError, match="vocab size"):
-        tokenize(hf, "pick", max_len=8, vocab_size=4)
+        tokenize(hf, "pick", None, max_len=8, vocab_size=4)
     with pytest.raises(FileNotFoundError, match="tokenizer.json"):
         make_tokenizer(str(tmp_path / "missing"))

@@ -38,13 +38,16 @@ def joint_forward(policy, obs, denoiser, x_t, t, *, valid=None, state=None, guid
         vp = split_heads(a.v_proj(xp), g.num_kv_heads)
         keys.append(kp)
         values.append(vp)
-        q = torch.cat(
-            [
-                rope(split_heads(a.q_proj(xp), g.num_heads), pos_pre),
-                rope(split_heads(e.q_proj(xs), g.num_heads), pos_suf),
-            ],
-            dim=2,
-        ) * q_scale
+        q = (
+            torch.cat(
+                [
+                    rope(split_heads(a.q_proj(xp), g.num_heads), pos_pre),
+                    rope(split_heads(e.q_proj(xs), g.num_heads), pos_suf),
+                ],
+                dim=2,
+            )
+            * q_scale
+        )
         k = torch.cat([kp, rope(split_heads(e.k_proj(xs), g.num_kv_heads), pos_suf)], dim=2)
         v = torch.cat([vp, split_heads(e.v_proj(xs), g.num_kv_heads)], dim=2)
         out = attention(q, k, v, mask)

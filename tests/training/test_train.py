@@ -55,7 +55,8 @@ def test_stats_train_checkpoint_and_loss_falls(dataset, tmp_path):
     ck = latest_checkpoint(tmp_path / "run")
     saved = json.loads((ck / "config.json").read_text())
     assert ModelConfig.from_dict(saved["model"]) == make_config("acot", "tiny")
-    assert json.loads((ck / "norm_stats.json").read_text())["mode"] == "quantile"
+    # The official ACoT data configs normalize by z-score (use_quantile_norm=False); pi0.5 by quantiles.
+    assert json.loads((ck / "norm_stats.json").read_text())["mode"] == "mean_std"
     metrics = [json.loads(line) for line in (tmp_path / "run/metrics.jsonl").read_text().splitlines()]
     assert metrics[-1]["step"] == 40 and {"loss", "lr", "samples_per_s", "grad_norm"} <= set(metrics[-1])
     policy = ACoTPolicy(make_config("acot", "tiny"))
@@ -138,6 +139,17 @@ def test_train_cli_with_overrides(dataset, tmp_path, capsys):
 def test_train_refuses_stats_computed_with_other_settings(dataset, tmp_path):
     cfg = TrainConfig(data=DataConfig(root=str(dataset)), steps=1, batch_size=2, out_dir=str(tmp_path / "x"))
     with pytest.raises(ValueError, match="delta_mask"):
+        train(cfg, progress=False)
+    assert not (tmp_path / "x").exists()
+
+
+def test_train_refuses_stats_without_reference_statistics(dataset, tmp_path):
+    """A stats file from before the EAR reference had its own statistics is named, with the command to fix it."""
+    stats = json.loads((dataset / "meta/acot_norm_stats.json").read_text())
+    del stats["features"]["coarse_actions"]
+    (tmp_path / "old.json").write_text(json.dumps(stats))
+    cfg = config(dataset, tmp_path / "x", steps=1, batch_size=2, norm_stats=str(tmp_path / "old.json"))
+    with pytest.raises(ValueError, match="'coarse_actions'.*rerun `acot stats`"):
         train(cfg, progress=False)
     assert not (tmp_path / "x").exists()
 

@@ -3,7 +3,9 @@
 Per sample (one frame of one episode): every camera resized-with-pad to the model's image size (augmented in
 training), the normalized state (continuous for pi0, discretized into the prompt for pi0.5), the task prompt,
 and both chunks cut from one window of future actions: the head chunk (H steps every s frames) and the EAR
-reference (H_ref steps every s_ref frames), each with a pad mask past the episode end.
+reference (H_ref steps every s_ref frames). Past the episode end both repeat its last frame; by default
+(pad_steps="repeat", the official code) those steps are real targets, with pad_steps="mask" they are marked invalid.
+The reference is normalized with its own statistics (REFERENCE_STATS_KEY), as the official pipeline does.
 """
 
 from __future__ import annotations
@@ -17,7 +19,18 @@ import torch
 from acot.config import ModelConfig
 from acot.data.lerobot import LeRobotDataset
 from acot.data.pipeline import InputTransform, pad_to
-from acot.data.transforms import FeatureStats, Normalizer, NormMode, chunk_rows, to_delta
+from acot.data.transforms import (
+    REFERENCE_STATS_KEY,
+    AugmentStyle,
+    FeatureStats,
+    Normalizer,
+    NormMode,
+    PadSteps,
+    PromptStyle,
+    check_choice,
+    chunk_rows,
+    to_delta,
+)
 from acot.types import ActionTargets, Observation
 
 
@@ -30,10 +43,21 @@ class DataConfig:
     action_key: str = "action"
     # True for the action dims that become deltas relative to the state (grippers stay absolute); () = absolute.
     delta_mask: tuple[bool, ...] = ()
-    norm_mode: NormMode = "quantile"
+    # None = as the official code for the model: z-score for ACoT models (the official data configs set
+    # use_quantile_norm=False), quantiles for pi0.5 and z-score for pi0 (openpi). The stats file holds both.
+    norm_mode: NormMode | None = None
     use_state: bool = True  # LIBERO in the paper trains without state
     tokenizer: str = ""  # a local folder with tokenizer.json; "" = the offline byte tokenizer
     augment: bool = True
+    # The defaults below follow the official ACoT-VLA code; "mask" / "legacy" are this project's earlier choices.
+    pad_steps: PadSteps = "repeat"  # chunk steps past the episode end: repeated last frame, supervised ("repeat")
+    augment_style: AugmentStyle = "openpi"  # openpi's crop/rotate (non-wrist cameras) + colour jitter
+    prompt_style: PromptStyle = "openpi"  # openpi's PaligemmaTokenizer cleaning (case kept) and token layout
+
+    def __post_init__(self) -> None:
+        check_choice("DataConfig.pad_steps", self.pad_steps, ("repeat", "mask"))
+        check_choice("DataConfig.augment_style", self.augment_style, ("openpi", "legacy"))
+        check_choice("DataConfig.prompt_style", self.prompt_style, ("openpi", "legacy"))
 
 
 def _camera_map(cfg: DataConfig, model: ModelConfig, ds: LeRobotDataset) -> dict[str, str]:
@@ -61,10 +85,26 @@ def stats_meta(cfg: DataConfig, model: ModelConfig) -> dict:
         "delta_mask": list(cfg.delta_mask),
         "head_horizon": model.head.horizon,
         "head_shift": model.head.shift,
+        "reference_horizon": model.reference.horizon,
+        "reference_shift": model.reference.shift,
+        "pad_steps": cfg.pad_steps,
     }
 
 
+def norm_mode_for(cfg: DataConfig, model: ModelConfig) -> NormMode:
+    if cfg.norm_mode is not None:
+        return cfg.norm_mode
+    if model.uses_agp:
+        return "mean_std"
+    return "quantile" if model.time_conditioning == "adarms" else "mean_std"
+
+
 def check_stats_meta(normalizer: Normalizer, cfg: DataConfig, model: ModelConfig, source: str) -> None:
+    if model.use_ear and REFERENCE_STATS_KEY not in normalizer.stats:
+        raise ValueError(
+            f"{source}: no statistics for {REFERENCE_STATS_KEY!r}, the EAR reference chunk (have "
+            f"{sorted(normalizer.stats)}); the file predates separate reference statistics: rerun `acot stats`"
+        )
     want = stats_meta(cfg, model)
     have = normalizer.meta
     if not have:
@@ -105,7 +145,11 @@ class ACoTDataset(torch.utils.data.Dataset):
         self.normalizer = normalizer
         self.inputs = None
         if normalizer is not None:
-            self.inputs = InputTransform(model, normalizer, self.cameras, cfg.state_key, cfg.use_state, cfg.tokenizer)
+            self.inputs = InputTransform(model, normalizer, self.cameras, cfg.state_key, cfg.use_state, cfg.tokenizer,
+                                         cfg.prompt_style, cfg.augment_style)  # fmt: skip
+            # Statistics from before the reference had its own (training refuses them for EAR models, see
+            # check_stats_meta) normalized it with the action statistics; evaluating such a checkpoint keeps that.
+            self._reference_key = REFERENCE_STATS_KEY if REFERENCE_STATS_KEY in normalizer.stats else cfg.action_key
         self._episode_end = np.zeros(len(self.ds), dtype=np.int64)
         self._task = np.zeros(len(self.ds), dtype=np.int64)
         for i, ep in enumerate(self.ds.episodes):
@@ -117,7 +161,7 @@ class ACoTDataset(torch.utils.data.Dataset):
 
     def action_chunk(self, row: int, horizon: int, shift: int) -> tuple[np.ndarray, np.ndarray]:
         """Un-normalized chunk (delta where configured) "t a_data" and its valid mask "t"."""
-        rows, valid = chunk_rows(row, int(self._episode_end[row]), horizon, shift)
+        rows, valid = chunk_rows(row, int(self._episode_end[row]), horizon, shift, self.cfg.pad_steps)
         chunk = self.actions[rows]
         if self.cfg.delta_mask:
             chunk = to_delta(chunk, self.state[row], np.asarray(self.cfg.delta_mask))
@@ -146,7 +190,7 @@ class ACoTDataset(torch.utils.data.Dataset):
         sample.update(
             actions=torch.from_numpy(pad_to(norm.normalize(self.cfg.action_key, head), m.action_dim)),
             actions_valid=torch.from_numpy(head_valid),
-            reference=torch.from_numpy(pad_to(norm.normalize(self.cfg.action_key, ref), m.action_dim)),
+            reference=torch.from_numpy(pad_to(norm.normalize(self._reference_key, ref), m.action_dim)),
             reference_valid=torch.from_numpy(ref_valid),
         )
         return sample
@@ -180,18 +224,25 @@ def collate(samples: list[dict]) -> tuple[Observation, ActionTargets]:
 
 
 def compute_stats(cfg: DataConfig, model: ModelConfig, mode: NormMode | None = None) -> Normalizer:
-    """Statistics of what the model is trained on: the state, and the actions after the delta transform, over
-    every valid step of every head chunk (so delta statistics match the deltas the model sees)."""
+    """Statistics of what the model is trained on: the state; the actions after the delta transform over every
+    step of every head chunk (so delta statistics match the deltas the model sees); and, under
+    REFERENCE_STATS_KEY, the same over every step of every EAR reference chunk (H_ref steps every s_ref frames).
+
+    As the official scripts/compute_norm_stats.py ("state", "actions", "coarse_actions" after the data
+    transforms), steps past the episode end count as the repeated last frame they are trained as; under
+    pad_steps="mask" only valid steps count. The official script samples ~10% of the batches and one frame of
+    each; this uses every frame (the same quantities, without the sampling noise)."""
     ds = ACoTDataset(cfg, model, normalizer=None, train=False)
     stats = {}
     if ds.state is not None:
         stats[cfg.state_key] = FeatureStats.of(ds.state)
-    chunks = []
-    for row in range(len(ds)):
-        chunk, valid = ds.action_chunk(row, model.head.horizon, model.head.shift)
-        chunks.append(chunk[valid])
-    stats[cfg.action_key] = FeatureStats.of(np.concatenate(chunks))
-    return Normalizer(stats, mode or cfg.norm_mode, meta=stats_meta(cfg, model))
+    for key, traj in ((cfg.action_key, model.head), (REFERENCE_STATS_KEY, model.reference)):
+        chunks = []
+        for row in range(len(ds)):
+            chunk, valid = ds.action_chunk(row, traj.horizon, traj.shift)
+            chunks.append(chunk[valid])
+        stats[key] = FeatureStats.of(np.concatenate(chunks))
+    return Normalizer(stats, mode or norm_mode_for(cfg, model), meta=stats_meta(cfg, model))
 
 
 def inputs_spec(ds: ACoTDataset) -> dict:
@@ -204,6 +255,7 @@ def inputs_spec(ds: ACoTDataset) -> dict:
         "action_key": cfg.action_key,
         "delta_mask": list(cfg.delta_mask),
         "tokenizer": cfg.tokenizer,
+        "prompt_style": cfg.prompt_style,  # inference must build the same prompts (absent = "legacy" checkpoints)
         "action_dim": int(ds.actions.shape[-1]),
     }
 

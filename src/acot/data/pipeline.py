@@ -16,13 +16,16 @@ import torch
 
 from acot.config import ModelConfig
 from acot.data.transforms import (
+    REFERENCE_STATS_KEY,
+    AugmentStyle,
     ByteTokenizer,
     HFTokenizer,
     Normalizer,
+    PromptStyle,
     augment,
+    check_choice,
     from_delta,
     image_to_model,
-    make_prompt,
     resize_with_pad,
     tokenize,
 )
@@ -47,6 +50,8 @@ class InputTransform:
 
     cameras: model camera name -> frame key. Model cameras without a frame key get a black, masked-out image
     (openpi's convention for robots with fewer cameras than the model).
+    prompt_style: "openpi" (PaligemmaTokenizer's cleaning and layout) or "legacy" (this project's earlier
+    lower-cased prompts); training and inference must use the same. augment_style: see `augment`.
     """
 
     def __init__(
@@ -57,13 +62,18 @@ class InputTransform:
         state_key: str,
         use_state: bool,
         tokenizer: str = "",
+        prompt_style: PromptStyle = "openpi",
+        augment_style: AugmentStyle = "openpi",
     ):
+        check_choice("prompt_style", prompt_style, ("openpi", "legacy"))
+        check_choice("augment_style", augment_style, ("openpi", "legacy"))
         bad = sorted(set(cameras) - set(model.image_keys))
         if bad:
             raise KeyError(f"camera map names model cameras {bad}; the model's cameras are {list(model.image_keys)}")
         self.model, self.normalizer, self.cameras = model, normalizer, dict(cameras)
         self.state_key, self.use_state = state_key, use_state
         self.tokenizer = make_tokenizer(tokenizer)
+        self.prompt_style, self.augment_style = prompt_style, augment_style
 
     @property
     def frame_keys(self) -> list[str]:
@@ -85,7 +95,7 @@ class InputTransform:
                         f"image {self.cameras[key]!r} must be uint8 (h, w, 3), got {raw.dtype} {raw.shape}"
                     )
                 img = image_to_model(resize_with_pad(raw, m.vision.image_size))
-                images[key] = img if generator is None else augment(img, generator)
+                images[key] = img if generator is None else augment(img, generator, key, self.augment_style)
                 masks[key] = True
             else:
                 images[key] = torch.full((3, m.vision.image_size, m.vision.image_size), -1.0)
@@ -99,8 +109,8 @@ class InputTransform:
         prompt = frame["prompt"]
         if not isinstance(prompt, str):
             raise ValueError(f"prompt must be a string, got {type(prompt).__name__}")
-        text = make_prompt(prompt, state if m.discrete_state else None)
-        tokens, token_mask = tokenize(self.tokenizer, text, m.max_token_len, m.llm.vocab_size)
+        tokens, token_mask = tokenize(self.tokenizer, prompt, state if m.discrete_state else None, m.max_token_len,
+                                      m.llm.vocab_size, self.prompt_style)  # fmt: skip
         return {
             "images": images,
             "image_masks": masks,
@@ -111,7 +121,11 @@ class InputTransform:
 
 
 class OutputTransform:
-    """Normalized model chunk "t a_model" -> dataset action space "t a_data": un-normalize, then undo deltas."""
+    """Normalized model chunk "t a_model" -> dataset action space "t a_data": un-normalize, then undo deltas.
+
+    `__call__` takes the head's chunk; `reference` the EAR's, un-normalized with the reference statistics (or,
+    for statistics written before those existed, with the action statistics its model was trained with).
+    """
 
     def __init__(self, normalizer: Normalizer, action_key: str, delta_mask: tuple[bool, ...] = ()):
         self.normalizer, self.action_key = normalizer, action_key
@@ -122,10 +136,14 @@ class OutputTransform:
             raise ValueError(f"delta_mask has {len(delta_mask)} entries, the actions {self.action_dim} dims")
         self.delta_mask = np.asarray(delta_mask, dtype=bool) if delta_mask else None
 
-    def __call__(self, actions: np.ndarray, state: np.ndarray | None) -> np.ndarray:
-        out = self.normalizer.unnormalize(self.action_key, actions[..., : self.action_dim].astype(np.float64))
+    def __call__(self, actions: np.ndarray, state: np.ndarray | None, key: str | None = None) -> np.ndarray:
+        out = self.normalizer.unnormalize(key or self.action_key, actions[..., : self.action_dim].astype(np.float64))
         if self.delta_mask is not None:
             if state is None:
                 raise ValueError("delta actions need the raw state to be turned back into absolute actions")
             out = from_delta(out, np.asarray(state, dtype=np.float64), self.delta_mask)
         return out.astype(np.float32)
+
+    def reference(self, coarse_actions: np.ndarray, state: np.ndarray | None) -> np.ndarray:
+        key = REFERENCE_STATS_KEY if REFERENCE_STATS_KEY in self.normalizer.stats else self.action_key
+        return self(coarse_actions, state, key)

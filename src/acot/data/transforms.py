@@ -2,6 +2,10 @@
 
 The same functions run in the dataset (training) and in the policy wrapper (inference), so what the model sees
 never depends on where it runs. Augmentation is the only training-only step.
+
+Defaults follow the official ACoT-VLA code (openpi-based): chunk steps past the episode end repeat the last
+frame and count as real steps, images are augmented as openpi's `preprocess_observation`, and prompts are cleaned
+and tokenized as openpi's `PaligemmaTokenizer`. The project's earlier choices stay available as named options.
 """
 
 from __future__ import annotations
@@ -17,16 +21,39 @@ import torch
 import torch.nn.functional as F
 
 NormMode = Literal["mean_std", "quantile"]
+# "repeat": steps past the episode end repeat its last frame and are supervised and attended to (the official
+# code: LeRobot clamps the query indices and openpi drops the `*_is_pad` flags); "mask": they are marked invalid.
+PadSteps = Literal["repeat", "mask"]
+# "openpi": crop/resize/rotate for non-wrist cameras only, then openpi's (augmax) colour jitter on every camera;
+# "legacy": the project's earlier augmentation (sqrt(0.95) area crop, rotation and jitter on every camera).
+AugmentStyle = Literal["openpi", "legacy"]
+# "openpi": PaligemmaTokenizer's cleaning and layout; "legacy": the project's earlier prompts (lower-cased, the
+# pi0 newline tokenized with the task, the state clipped to [-1, 1] before binning).
+PromptStyle = Literal["openpi", "legacy"]
+
+# The key of the EAR reference's statistics in a stats file: the official norm_stats.json calls it
+# "coarse_actions" (scripts/compute_norm_stats.py), next to "state" and "actions".
+REFERENCE_STATS_KEY = "coarse_actions"
+
+
+def check_choice(name: str, value: str, choices: tuple[str, ...]) -> None:
+    if value not in choices:
+        raise ValueError(f"{name}={value!r}: choose one of {', '.join(map(repr, choices))}")
 
 
 # ------------------------------------------------------------------------------------------------ chunking
-def chunk_rows(row: int, episode_end: int, horizon: int, shift: int) -> tuple[np.ndarray, np.ndarray]:
+def chunk_rows(
+    row: int, episode_end: int, horizon: int, shift: int, pad_steps: PadSteps = "repeat"
+) -> tuple[np.ndarray, np.ndarray]:
     """Rows of the chunk that starts at `row` (the current frame's action first), every `shift` frames.
 
-    Steps past the episode end repeat its last row and are marked invalid. -> rows "t", valid "t" bool.
+    Steps past the episode end repeat its last row; they are valid under pad_steps="repeat" (the official code:
+    `raw_actions[:(H - 1) * s + 1:s]` of a LeRobot window clamped to the episode) and invalid under "mask".
+    -> rows "t", valid "t" bool.
     """
+    check_choice("pad_steps", pad_steps, ("repeat", "mask"))
     rows = row + shift * np.arange(horizon)
-    valid = rows < episode_end
+    valid = np.ones(horizon, dtype=bool) if pad_steps == "repeat" else rows < episode_end
     return np.minimum(rows, episode_end - 1), valid
 
 
@@ -132,8 +159,86 @@ def image_to_model(image: np.ndarray) -> torch.Tensor:
     return torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1).float() / 127.5 - 1.0
 
 
-def augment(image: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
-    """Training-only: random crop (95% area) resized back, rotation within +-5 deg, colour jitter. "c h w"."""
+# openpi's preprocess_observation (models/model.py): augmax.RandomCrop(int(w * 0.95), int(h * 0.95)) (95% per side,
+# 90.25% of the area), Resize back, Rotate((-5, 5)) for cameras whose name lacks "wrist", then
+# ColorJitter(brightness=0.3, contrast=0.4, saturation=0.5) for every camera.
+CROP_PER_SIDE = 0.95
+ROTATE_DEG = 5.0
+# augmax 0.4.1 (the version both lock files pin) ColorJitter: hue keeps its default 0.1 (a fraction of the colour
+# wheel), the whole jitter is applied with its default probability p=0.5, and its saturation step discards its
+# own result, so saturation=0.5 has no effect. These constants are what the official training actually ran.
+JITTER_BRIGHTNESS, JITTER_CONTRAST, JITTER_HUE, JITTER_P = 0.3, 0.4, 0.1, 0.5
+
+
+def is_wrist_camera(name: str) -> bool:
+    """openpi skips the geometric augmentation for cameras whose model name contains "wrist"."""
+    return "wrist" in name
+
+
+def crop_resize_rotate(x: torch.Tensor, dy: float, dx: float, angle: float, crop: float = CROP_PER_SIDE):
+    """One bilinear resampling of "c h w" (values in [0, 1]): a crop of int(crop * size) pixels per side centred
+    `dy`, `dx` pixels off the image centre, resized back to h x w and rotated by `angle` radians about the centre;
+    outside the image reads 0 (augmax: map_coordinates order 1, mode "constant")."""
+    c, h, w = x.shape
+    ch, cw = int(h * crop), int(w * crop)
+    # augmax composes Crop @ Resize @ Rotate on output coordinates centred at (size / 2 - 0.5), rows first.
+    ys = torch.arange(h, dtype=torch.float64) - (h / 2 - 0.5)
+    xs = torch.arange(w, dtype=torch.float64) - (w / 2 - 0.5)
+    yo, xo = torch.meshgrid(ys, xs, indexing="ij")
+    cos, sin = math.cos(angle), math.sin(angle)
+    yi = (cos * yo + sin * xo) * (ch / h) + dy
+    xi = (-sin * yo + cos * xo) * (cw / w) + dx
+    # grid_sample (align_corners=False) reads pixel index i at (2 i + 1) / size - 1 = 2 * centred / size.
+    grid = torch.stack([2 * xi / w, 2 * yi / h], dim=-1)[None].to(x.dtype)
+    return F.grid_sample(x[None], grid, mode="bilinear", padding_mode="zeros", align_corners=False)[0]
+
+
+def rgb_to_hsv(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """ "c h w" RGB in [0, 1] -> hue (fraction of a turn, augmax's range [-1/6, 5/6)), saturation, value."""
+    value, argmax = x.max(0)
+    span = value - x.min(0).values
+    second = x.gather(0, ((argmax + 1) % 3)[None])[0]
+    third = x.gather(0, ((argmax + 2) % 3)[None])[0]
+    hue = torch.where(span == 0, 0.0, (2 * argmax + (second - third) / span.clamp_min(1e-12)) / 6)
+    saturation = torch.where(value == 0, 0.0, span / value.clamp_min(1e-12))
+    return hue, saturation, value
+
+
+def hsv_to_rgb(hue: torch.Tensor, saturation: torch.Tensor, value: torch.Tensor) -> torch.Tensor:
+    n = torch.tensor([5.0, 3.0, 1.0], dtype=value.dtype).view(3, 1, 1)
+    k = torch.remainder(n + hue[None] * 6, 6)
+    return value[None] - value[None] * saturation[None] * torch.minimum(k, 4 - k).clamp(0, 1)
+
+
+def jitter_colors(x: torch.Tensor, brightness: float, contrast: float, hue: float) -> torch.Tensor:
+    """augmax's ColorJitter with fixed amounts, "c h w" in [0, 1]: brightness and contrast act on the HSV value,
+    hue shifts; each is a pixelwise bijection of [0, 1] (no clipping needed)."""
+    h, s, v = rgb_to_hsv(x)
+    v = v * (1 + brightness) if brightness < 0 else v * (1 - brightness) + brightness
+    slant = math.tan((contrast + 1) * math.pi / 4)
+    low = slant / (2 * (1 + slant))  # augmax's (slant - slant^2) / (2 (1 - slant^2)), without its 0/0 at slant=1
+    v = torch.where(v < low, v / slant, torch.where(v > 1 - low, v / slant + 1 - 1 / slant, slant * (v - 0.5) + 0.5))
+    return hsv_to_rgb(h + hue, s, v)
+
+
+def augment_openpi(image: torch.Tensor, generator: torch.Generator, wrist: bool) -> torch.Tensor:
+    """Training-only, "c h w" in [-1, 1]: openpi's augmentation (geometric part skipped for wrist cameras)."""
+    c, h, w = image.shape
+    u = lambda lo, hi: lo + (hi - lo) * torch.rand((), generator=generator, dtype=torch.float64).item()  # noqa: E731
+    x = (image.float() + 1) / 2
+    if not wrist:
+        lim_y, lim_x = (h - int(h * CROP_PER_SIDE)) / 2, (w - int(w * CROP_PER_SIDE)) / 2
+        dy, dx = u(-lim_y, lim_y), u(-lim_x, lim_x)
+        x = crop_resize_rotate(x, dy, dx, math.radians(u(-ROTATE_DEG, ROTATE_DEG)))
+    amounts = u(-JITTER_BRIGHTNESS, JITTER_BRIGHTNESS), u(-JITTER_CONTRAST, JITTER_CONTRAST), u(-JITTER_HUE, JITTER_HUE)
+    if u(0, 1) < JITTER_P:
+        x = jitter_colors(x, *amounts)
+    return (x.clamp(0, 1) * 2 - 1).to(image.dtype)  # the maps keep [0, 1]; the clamp only catches rounding
+
+
+def augment_legacy(image: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
+    """The project's earlier augmentation, "c h w": random crop (95% area) resized back, rotation within +-5 deg,
+    multiplicative colour jitter, on every camera."""
     c, h, w = image.shape
     r = lambda: torch.rand((), generator=generator).item()  # noqa: E731
     scale = math.sqrt(0.95)
@@ -154,14 +259,22 @@ def augment(image: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
     return (x.clamp(0, 1) * 2 - 1).to(image.dtype)
 
 
+def augment(image: torch.Tensor, generator: torch.Generator, camera: str, style: AugmentStyle = "openpi"):
+    """Training-only augmentation of the model camera `camera`'s "c h w" image in [-1, 1]."""
+    check_choice("augment_style", style, ("openpi", "legacy"))
+    if style == "legacy":
+        return augment_legacy(image, generator)
+    return augment_openpi(image, generator, wrist=is_wrist_camera(camera))
+
+
 # ------------------------------------------------------------------------------------------------ prompts
 class ByteTokenizer:
     """The offline default: UTF-8 bytes shifted by 2 (0 = pad, 1 = BOS). Needs no files and no download."""
 
     vocab_size = 258
 
-    def encode(self, text: str) -> list[int]:
-        return [1] + [b + 2 for b in text.encode("utf-8")]
+    def encode(self, text: str, bos: bool = True) -> list[int]:
+        return [1] * bos + [b + 2 for b in text.encode("utf-8")]
 
 
 class HFTokenizer:
@@ -178,29 +291,57 @@ class HFTokenizer:
         bos = self._tok.token_to_id("<bos>")
         self._bos = [] if bos is None else [bos]
 
-    def encode(self, text: str) -> list[int]:
-        return self._bos + self._tok.encode(text, add_special_tokens=False).ids
+    def encode(self, text: str, bos: bool = True) -> list[int]:
+        """SentencePiece's encode(text, add_bos=bos): the file's own post-processor (which may add <bos>) is off."""
+        return self._bos * bos + self._tok.encode(text, add_special_tokens=False).ids
 
 
-def discretize_state(state: np.ndarray, bins: int = 256) -> list[int]:
-    """Normalized state in [-1, 1] -> bin indices, as pi0.5 writes them into the prompt."""
+def discretize_state(state: np.ndarray, bins: int = 256, clip: bool = False) -> list[int]:
+    """Normalized state -> bin indices, as pi0.5 writes them into the prompt: openpi's
+    np.digitize(state, linspace(-1, 1, bins + 1)[:-1]) - 1, unclipped (below -1 gives -1, above 1 gives bins - 1);
+    clip=True (the legacy prompt) clips to [-1, 1] first."""
     edges = np.linspace(-1, 1, bins + 1)[:-1]
-    return (np.digitize(np.clip(state, -1, 1), edges) - 1).tolist()
+    return (np.digitize(np.clip(state, -1, 1) if clip else state, edges) - 1).tolist()
 
 
-def make_prompt(task: str, state: np.ndarray | None) -> str:
-    """pi0.5 prompt ("Task: ..., State: ...;\\nAction: ") when a normalized state is given; pi0's otherwise."""
-    task = task.strip().replace("_", " ").lower()
+def clean_task(task: str, style: PromptStyle = "openpi") -> str:
+    """openpi: strip, "_" -> " ", "\n" -> " " (case kept); legacy: strip, "_" -> " ", lower-case."""
+    check_choice("prompt_style", style, ("openpi", "legacy"))
+    if style == "legacy":
+        return task.strip().replace("_", " ").lower()
+    return task.strip().replace("_", " ").replace("\n", " ")
+
+
+def make_prompt(task: str, state: np.ndarray | None, style: PromptStyle = "openpi") -> str:
+    """pi0.5 prompt ("Task: ..., State: ...;\nAction: ") when a normalized state is given; pi0's otherwise."""
+    text = clean_task(task, style)
     if state is None:
-        return task + "\n"
-    return f"Task: {task}, State: {' '.join(map(str, discretize_state(state)))};\nAction: "
+        return text + "\n"
+    return f"Task: {text}, State: {' '.join(map(str, discretize_state(state, clip=style == 'legacy')))};\nAction: "
 
 
-def tokenize(tokenizer, text: str, max_len: int, vocab_size: int) -> tuple[np.ndarray, np.ndarray]:
+def encode_prompt(tokenizer, task: str, state: np.ndarray | None, style: PromptStyle = "openpi") -> list[int]:
+    """Prompt token ids as openpi's PaligemmaTokenizer.tokenize builds them: pi0.5 encodes the whole prompt with
+    BOS (its "\n" inside the text); pi0 encodes the task with BOS and then "\n" on its own (no BOS), so the
+    newline is always the "start of answer" token and never merges with the task's last characters."""
+    text = make_prompt(task, state, style)
+    if state is None and style == "openpi":
+        return tokenizer.encode(text[:-1]) + tokenizer.encode("\n", bos=False)
+    return tokenizer.encode(text)
+
+
+def pad_tokens(ids: list[int], max_len: int, vocab_size: int) -> tuple[np.ndarray, np.ndarray]:
     """-> ids "l" (zero-padded / truncated to max_len) and mask "l" bool."""
-    ids = tokenizer.encode(text)[:max_len]
+    ids = ids[:max_len]
     if ids and max(ids) >= vocab_size:
         raise ValueError(f"token id {max(ids)} >= model vocab size {vocab_size}: tokenizer and model do not match")
     out = np.zeros(max_len, dtype=np.int64)
     out[: len(ids)] = ids
     return out, np.arange(max_len) < len(ids)
+
+
+def tokenize(
+    tokenizer, task: str, state: np.ndarray | None, max_len: int, vocab_size: int, style: PromptStyle = "openpi"
+) -> tuple[np.ndarray, np.ndarray]:
+    """Task text (+ normalized state for pi0.5) -> ids "l" and mask "l" bool."""
+    return pad_tokens(encode_prompt(tokenizer, task, state, style), max_len, vocab_size)

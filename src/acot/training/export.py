@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 from safetensors.torch import load_file, save_file
 
+from acot.data.transforms import REFERENCE_STATS_KEY
 from acot.training.checkpoint import check_checkpoint, resolve_policy_path
 
 
@@ -77,14 +78,19 @@ def export_policy(checkpoint: str | Path, out: str | Path, weights: str = "ema")
 LIBERO_CAMERAS = ("observation.images.image", "observation.images.wrist_image")
 
 
-def openpi_norm_stats(path: str | Path, state_key: str, action_key: str) -> dict:
+def openpi_norm_stats(path: str | Path, state_key: str, action_key: str, mode: str = "quantile") -> dict:
     """openpi's norm_stats.json ({"norm_stats": {"state": {mean, std, q01, q99}, "actions": ...}}) -> this
-    project's statistics (quantile mode, as openpi normalizes pi0.5)."""
+    project's statistics in `mode` (openpi normalizes pi0.5 by quantiles, the official ACoT code by z-score).
+    The official ACoT code's files also carry "coarse_actions", the EAR reference's statistics: taken when
+    present."""
     path = Path(path)
     try:
         stats = json.loads(path.read_text())["norm_stats"]
         features = {}
-        for theirs, ours in (("state", state_key), ("actions", action_key)):
+        pairs = [("state", state_key), ("actions", action_key)]
+        if "coarse_actions" in stats:
+            pairs.append(("coarse_actions", REFERENCE_STATS_KEY))
+        for theirs, ours in pairs:
             entry = stats[theirs]
             features[ours] = {f: np.asarray(entry[f], dtype=np.float64).reshape(-1).tolist()
                               for f in ("mean", "std", "q01", "q99")}  # fmt: skip
@@ -95,7 +101,7 @@ def openpi_norm_stats(path: str | Path, state_key: str, action_key: str) -> dict
     except (json.JSONDecodeError, KeyError, TypeError, ValueError) as exc:
         raise ValueError(f"{path}: not openpi norm stats ({type(exc).__name__}: {exc}); expected "
                          '{"norm_stats": {"state": {...}, "actions": {...}}}') from None  # fmt: skip
-    return {"mode": "quantile", "computed_with": {}, "features": features}
+    return {"mode": mode, "computed_with": {}, "features": features}
 
 
 def import_policy(
@@ -116,12 +122,13 @@ def import_policy(
     import torch
 
     from acot.config import make_config
+    from acot.data.dataset import DataConfig, norm_mode_for
     from acot.models import ACoTPolicy
     from acot.models.weights import load_pretrained
 
     out = _new_folder(out)
-    stats = openpi_norm_stats(norm_stats, state_key, action_key)
     cfg = make_config(model, size)
+    stats = openpi_norm_stats(norm_stats, state_key, action_key, norm_mode_for(DataConfig(), cfg))
     cameras = dict(cameras or zip(cfg.image_keys, LIBERO_CAMERAS, strict=False))  # 2 of 2 or 3 cameras
     unknown = sorted(set(cameras) - set(cfg.image_keys))
     if unknown:
@@ -148,6 +155,7 @@ def import_policy(
         "action_key": action_key,
         "delta_mask": [],
         "tokenizer": "tokenizer.json" if tok_file else "",
+        "prompt_style": "openpi",  # openpi-trained weights saw openpi's prompts
         "action_dim": action_dim,
     }
     origin = {"weights": str(source), "norm_stats": str(norm_stats), "layout": report.layout}

@@ -21,7 +21,15 @@ import torch.distributed as dist
 from tqdm import tqdm
 
 from acot.config import ModelConfig, SizeName, make_config
-from acot.data.dataset import ACoTDataset, DataConfig, check_stats_meta, collate, default_stats_path, inputs_spec
+from acot.data.dataset import (
+    ACoTDataset,
+    DataConfig,
+    check_stats_meta,
+    collate,
+    default_stats_path,
+    inputs_spec,
+    norm_mode_for,
+)
 from acot.data.transforms import Normalizer
 from acot.models import ACoTPolicy
 from acot.models.flow import sample_time
@@ -177,9 +185,11 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
         device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")))
         torch.cuda.set_device(device)
     stats_path = Path(cfg.norm_stats) if cfg.norm_stats else default_stats_path(cfg.data.root)
-    normalizer = Normalizer.load(stats_path)
+    loaded = Normalizer.load(stats_path)
     policy = build_policy(cfg).to(device)
-    check_stats_meta(normalizer, cfg.data, policy.cfg, str(stats_path))
+    check_stats_meta(loaded, cfg.data, policy.cfg, str(stats_path))
+    # The mode is a training setting (the file holds mean/std and quantiles); the checkpoint records it.
+    normalizer = Normalizer(loaded.stats, norm_mode_for(cfg.data, policy.cfg), loaded.meta)
     dataset = ACoTDataset(cfg.data, policy.cfg, normalizer, train=True)
     out_dir = Path(cfg.out_dir)
     resume_from = None
