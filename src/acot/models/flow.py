@@ -61,10 +61,17 @@ def masked_mse(pred: torch.Tensor, target: torch.Tensor, valid: torch.Tensor, di
 
 
 def sincos_time_embedding(t: torch.Tensor, dim: int, min_period: float = 4e-3, max_period: float = 4.0):
-    """pi0's sine-cosine embedding of a scalar time in [0, 1]: "b" -> "b d"."""
+    """pi0's sine-cosine embedding of a scalar time in [0, 1]: "b" -> "b d".
+
+    In float32, op by op as the JAX `posemb_sincos` that trained pi0.5 and the official ACoT model
+    (openpi's PyTorch port uses float64): at the shortest period the angle reaches ~1.5e3 rad, where a float32
+    ulp is ~1e-4 rad, enough to move velocities by a few 1e-5.
+    """
     if dim % 2:
         raise ValueError(f"time embedding dim must be even, got {dim}")
-    fraction = torch.linspace(0.0, 1.0, dim // 2, device=t.device, dtype=torch.float64)
-    period = min_period * (max_period / min_period) ** fraction
-    angle = t.to(torch.float64)[:, None] * (2 * math.pi / period)[None, :]
-    return torch.cat([angle.sin(), angle.cos()], dim=-1).float()
+    f32 = dict(device=t.device, dtype=torch.float32)
+    fraction = torch.linspace(0.0, 1.0, dim // 2, **f32)
+    period = torch.tensor(min_period, **f32) * torch.tensor(max_period / min_period, **f32) ** fraction
+    freq = 1.0 / period * 2 * torch.tensor(math.pi, **f32)
+    angle = t.float()[:, None] * freq[None, :]
+    return torch.cat([angle.sin(), angle.cos()], dim=-1)
