@@ -54,7 +54,8 @@ def test_stats_train_checkpoint_and_loss_falls(dataset, tmp_path):
     assert [p.name for p in list_checkpoints(tmp_path / "run")] == ["step_000020", "step_000040"]
     ck = latest_checkpoint(tmp_path / "run")
     saved = json.loads((ck / "config.json").read_text())
-    assert ModelConfig.from_dict(saved["model"]) == make_config("acot", "tiny")
+    # The official recipe freezes the VLM's LLM (not its embedder choice, SigLIP or the experts) for ACoT models.
+    assert ModelConfig.from_dict(saved["model"]) == dataclasses.replace(make_config("acot", "tiny"), freeze_llm=True)
     # The official ACoT data configs normalize by z-score (use_quantile_norm=False); pi0.5 by quantiles.
     assert json.loads((ck / "norm_stats.json").read_text())["mode"] == "mean_std"
     metrics = [json.loads(line) for line in (tmp_path / "run/metrics.jsonl").read_text().splitlines()]
@@ -283,3 +284,22 @@ def test_init_from_a_pi05_checkpoint_writes_a_report(dataset, tmp_path):
     report = json.loads((tmp_path / "run/init_report.json").read_text())
     assert report["layout"] == "openpi_pytorch" and not report["missing"]
     assert report["copied"]["ear.denoiser.action_in_proj.weight"] == "head.action_in_proj.weight"
+
+
+def test_official_recipe_freezes_the_llm_of_acot_models_only():
+    from acot.training.train import TRAIN_PRESETS
+
+    tiny = TRAIN_PRESETS["tiny"]
+    acot = dataclasses.replace(tiny, model="acot").model_config()
+    assert acot.freeze_llm and acot.freeze_llm_embedder
+    assert not dataclasses.replace(tiny, model="pi05").model_config().freeze_llm
+    assert not dataclasses.replace(tiny, model="acot", freeze_llm=False).model_config().freeze_llm
+    assert not TRAIN_PRESETS["vlabench"].model_config().freeze_llm_embedder  # official VLABench trains it
+    g1 = TRAIN_PRESETS["agibot_g1"].model_config()
+    assert (g1.head.horizon, g1.reference.horizon, g1.reference.shift) == (30, 30, 2)
+    policy = ACoTPolicy(dataclasses.replace(acot, freeze_llm_embedder=False))
+    lm = policy.backbone.language_model
+    assert lm.embed_tokens.weight.requires_grad
+    assert not any(p.requires_grad for n, p in lm.named_parameters() if not n.startswith("embed_tokens."))
+    assert all(p.requires_grad for p in policy.backbone.paligemma.vision_tower.parameters())
+    assert all(p.requires_grad for p in policy.backbone.paligemma.multi_modal_projector.parameters())

@@ -59,7 +59,11 @@ class TrainConfig:
     weight_decay: float = 1e-10
     grad_clip: float = 1.0
     ema_decay: float = 0.999
-    freeze_llm: bool = False
+    # None = the official recipe: the VLM's Gemma LLM frozen for ACoT models (every official acot_* preset),
+    # trained for pi0.5 / pi0 (openpi's baselines). SigLIP, its projector and the experts always train.
+    freeze_llm: bool | None = None
+    # With a frozen LLM, keep its token embedding trainable (the official VLABench and Go-1 wipe / pour presets).
+    train_llm_embedder: bool = False
     freeze_vision: bool = False
     seed: int = 0
     save_every: int = 500
@@ -90,7 +94,8 @@ class TrainConfig:
         ref = {k: v for k, v in (("horizon", self.ref_horizon), ("shift", self.ref_shift)) if v}
         if ref:
             cfg = dataclasses.replace(cfg, reference=dataclasses.replace(cfg.reference, **ref))
-        return dataclasses.replace(cfg, freeze_llm=self.freeze_llm or cfg.freeze_llm)
+        freeze = cfg.uses_agp if self.freeze_llm is None else self.freeze_llm
+        return dataclasses.replace(cfg, freeze_llm=freeze, freeze_llm_embedder=not self.train_llm_embedder)
 
 
 def _paper(steps: int, use_state: bool, **kw) -> TrainConfig:
@@ -112,9 +117,10 @@ def _paper(steps: int, use_state: bool, **kw) -> TrainConfig:
 TRAIN_PRESETS: dict[str, TrainConfig] = {
     "libero": _paper(40_000, use_state=False),  # delta EEF, H=10, no state
     "libero_plus": _paper(100_000, use_state=False),
-    "vlabench": _paper(60_000, use_state=True),  # absolute EEF with state
-    "agibot_g1": _paper(50_000, use_state=True, head_horizon=30),  # absolute joints, 22-DoF
-    "agilex": _paper(50_000, use_state=True, head_horizon=30),  # absolute joints, 14-DoF
+    "vlabench": _paper(60_000, use_state=True, train_llm_embedder=True),  # absolute EEF with state
+    # Real robots (official acot_go1_* / acot_agilex_*): head and reference both 30 steps (shifts 1 and 2).
+    "agibot_g1": _paper(50_000, use_state=True, head_horizon=30, ref_horizon=30),  # absolute joints, 22-DoF
+    "agilex": _paper(50_000, use_state=True, head_horizon=30, ref_horizon=30),  # absolute joints, 14-DoF
     "tiny": TrainConfig(size="tiny", steps=2000, batch_size=32, peak_lr=5e-4, warmup_steps=100, decay_steps=2000,
                         final_lr=5e-5, save_every=500),
 }  # fmt: skip
