@@ -39,13 +39,14 @@ class Budget:
 
 @dataclass(frozen=True)
 class Cell:
-    """One trained-and-evaluated model: a preset (plus reference overrides) and a seed."""
+    """One trained-and-evaluated model: a preset (plus reference / padding overrides) and a seed."""
 
     name: str
     model: str
     seed: int = 0
     ref_horizon: int = 0
     ref_shift: int = 0
+    pad_steps: str = "repeat"  # "mask": steps past the episode end are masked out (this project's earlier choice)
 
     @property
     def folder(self) -> str:
@@ -83,7 +84,7 @@ def train_cell(cell: Cell, data: Path, out: Path, budget: Budget, progress: bool
         model=cell.model,
         ref_horizon=cell.ref_horizon,
         ref_shift=cell.ref_shift,
-        data=DataConfig(root=str(data)),
+        data=DataConfig(root=str(data), pad_steps=cell.pad_steps),
         out_dir=str(run),
         steps=budget.steps,
         decay_steps=budget.steps,
@@ -212,13 +213,16 @@ TABLES: dict[str, list[Cell]] = {
     "matched": [Cell("baseline", "pi05"), Cell("600M head", "pi05_head600m"),
                 Cell("600M head, 20 steps", "pi05_head600m_20steps"), Cell("EAR 5+5 steps", "acot_ear_5steps"),
                 Cell("+EAR+IAR", "acot")],
+    # The official model against this project's earlier choices on the same budget: residual pre-norm AGP with
+    # frame-time RoPE, masked IAR, masked padding steps.
+    "variants": [Cell("+EAR+IAR", "acot"), Cell("project variant", "acot_residual", pad_steps="mask")],
 }  # fmt: skip
 
 
 @dataclass(frozen=True)
 class AblateConfig:
     out: str = "runs/ablate"
-    tables: tuple[str, ...] = ("modules", "iar", "reference", "matched", "robustness")
+    tables: tuple[str, ...] = ("modules", "iar", "reference", "matched", "variants", "robustness")
     seeds: tuple[int, ...] = (0, 1, 2)
     tasks: tuple[str, ...] = mw.DEFAULT_TASKS
     demos: int = 25
