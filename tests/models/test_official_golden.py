@@ -21,30 +21,23 @@ import pytest
 import torch
 from safetensors.torch import load_file, save_file
 
-from acot.config import GemmaConfig, IARConfig, TrajectoryConfig, VisionConfig, make_config
 from acot.models import ACoTPolicy
 from acot.models.weights import WeightsError, detect_layout, load_pretrained
-from acot.types import ActionTargets, Observation
+from acot.types import ActionTargets
+from tests.models.golden import TOL, assert_prefix_matches, config_with_overrides, observation
 
 FIXTURE = Path(__file__).parents[1] / "fixtures" / "official_acot_tiny"
 PARAMS = FIXTURE / "params.safetensors"
-TOL = {"atol": 1e-5, "rtol": 1e-5}
-KINDS = {"vision": VisionConfig, "llm": GemmaConfig, "ear_expert": GemmaConfig, "head_expert": GemmaConfig,
-         "head": TrajectoryConfig, "reference": TrajectoryConfig, "iar": IARConfig}  # fmt: skip
 
 
 def fixture_config(meta: dict, preset: str = "acot"):
     """make_config(preset, "tiny") with the fixture's overrides (the fields the official side was built from)."""
-    overrides = {}
-    for key, value in meta["overrides_of_make_config_acot_tiny"].items():
-        if key in KINDS:
-            value = KINDS[key](**value)
-        overrides[key] = tuple(value) if isinstance(value, list) else value
+    overrides = dict(meta["overrides_of_make_config_acot_tiny"])
     if preset == "acot_ear":
         overrides["iar"] = None
     if preset == "acot_iar":
         overrides["ear_expert"] = None
-    return dataclasses.replace(make_config(preset, "tiny"), **overrides)
+    return config_with_overrides(preset, overrides)
 
 
 @pytest.fixture(scope="module")
@@ -61,15 +54,6 @@ def fixture():
     with torch.no_grad():
         cache = policy.backbone(observation(cfg, golden))
     return meta, golden, policy, report, cache
-
-
-def observation(cfg, golden: dict) -> Observation:
-    return Observation(
-        images={k: golden[f"images.{k}"] for k in cfg.image_keys},
-        image_masks={k: golden[f"image_masks.{k}"] for k in cfg.image_keys},
-        tokens=golden["tokens"],
-        token_mask=golden["token_mask"],
-    )
 
 
 def guidance(policy: ACoTPolicy, golden: dict, cache):
@@ -103,13 +87,7 @@ def test_stacked_and_reshaped_tensors_land_where_they_belong(fixture):
 # ------------------------------------------------------------------------------------------------ stage by stage
 def test_prefix_cache_matches_official(fixture):
     _, golden, _, _, cache = fixture
-    assert not cache.mask.all()  # the fixture has padded tokens and an absent camera
-    # Every token, padded ones included: the official IAR reads every prefix token's K/V.
-    for i in range(cache.num_layers):
-        for name, ours in (("keys", cache.keys[i]), ("values", cache.values[i])):
-            theirs = golden[f"prefix_{name}.{i}"]
-            assert ours.shape == theirs.shape, name
-            torch.testing.assert_close(ours, theirs, **TOL, msg=f"layer {i} {name}")
+    assert_prefix_matches(cache, golden)
 
 
 def test_implicit_reasoner_matches_official(fixture):

@@ -9,7 +9,6 @@ every layer, and sample_actions with fixed noise. The weights are loaded through
 
 from __future__ import annotations
 
-import dataclasses
 import json
 from pathlib import Path
 
@@ -17,22 +16,17 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
-from acot.config import GemmaConfig, TrajectoryConfig, VisionConfig, make_config
 from acot.models import ACoTPolicy
 from acot.models.weights import load_pretrained
-from acot.types import ActionTargets, Observation
+from acot.types import ActionTargets
+from tests.models.golden import TOL, assert_prefix_matches, config_with_overrides, observation
 
 FIXTURE = Path(__file__).parents[1] / "fixtures" / "openpi_pi05_tiny"
-TOL = {"atol": 1e-5, "rtol": 1e-5}
 
 
 def fixture_config(meta: dict):
     """make_config("pi05", "tiny") with the fixture's overrides (the fields openpi's side was built from)."""
-    kinds = {"vision": VisionConfig, "llm": GemmaConfig, "head_expert": GemmaConfig, "head": TrajectoryConfig}
-    overrides = {}
-    for key, value in meta["overrides_of_make_config_pi05_tiny"].items():
-        overrides[key] = kinds[key](**value) if key in kinds else tuple(value) if isinstance(value, list) else value
-    return dataclasses.replace(make_config("pi05", "tiny"), **overrides)
+    return config_with_overrides("pi05", meta["overrides_of_make_config_pi05_tiny"])
 
 
 def load_fixture(weights: Path = FIXTURE / "model.safetensors"):
@@ -41,15 +35,6 @@ def load_fixture(weights: Path = FIXTURE / "model.safetensors"):
     policy = ACoTPolicy(fixture_config(meta)).eval()
     report = load_pretrained(policy, weights)
     return meta, golden, policy, report
-
-
-def observation(cfg, golden: dict) -> Observation:
-    return Observation(
-        images={k: golden[f"images.{k}"] for k in cfg.image_keys},
-        image_masks={k: golden[f"image_masks.{k}"] for k in cfg.image_keys},
-        tokens=golden["tokens"],
-        token_mask=golden["token_mask"],
-    )
 
 
 @pytest.fixture(scope="module")
@@ -72,14 +57,7 @@ def test_prefix_cache_matches_openpi(fixture):
     _, golden, policy, _ = fixture
     with torch.no_grad():
         cache = policy.backbone(observation(policy.cfg, golden))
-    assert not cache.mask.all()  # the fixture has padded tokens and an absent camera
-    # All tokens, padded ones included: the official IAR reads every prefix token's K/V, so the padded tokens'
-    # (openpi: positions that repeat the last valid one, an all-masked attention row) must match too.
-    for i in range(cache.num_layers):
-        for name, ours in (("keys", cache.keys[i]), ("values", cache.values[i])):
-            theirs = golden[f"prefix_{name}.{i}"]
-            assert ours.shape == theirs.shape, name
-            torch.testing.assert_close(ours, theirs, **TOL, msg=f"layer {i} {name}")
+    assert_prefix_matches(cache, golden)
 
 
 def test_velocity_matches_openpi_training_forward(fixture):
