@@ -23,9 +23,11 @@ Key layouts handled (one loader, rules applied in order):
 Two properties of real sources need care:
   - PaliGemma ties its token embedding to `lm_head`. Writers that deduplicate shared tensors
     (`safetensors.torch.save_model`, used by openpi's conversion and LeRobot <= 0.6, and huggingface_hub's
-    `save_torch_state_dict`, used by LeRobot since) store only `...paligemma.lm_head.weight` and name
-    `embed_tokens` as its alias in the file's metadata. The embedding is read through that alias, or, in a
-    file without it, from the VLM's lm_head (as LeRobot's loader does); the report lists it under `tied`.
+    `save_torch_state_dict`, used by LeRobot since) store only `...paligemma.lm_head.weight` of a tied pair
+    and name `embed_tokens` as its alias in the file's metadata (converted and published pi0.5 files; LeRobot
+    0.6.1's own pi05 unties the two, so its saves hold both and the stored embed_tokens wins). The embedding is
+    read through that alias, or, in a file without it, from the VLM's lm_head (as LeRobot's loader does); the
+    report lists it under `tied`.
   - Hugging Face's PaliGemma checkpoints pad the token table to 257216 rows; pi0 uses the first 257152
     (256000 Gemma + 1024 location + 128 segmentation tokens). A larger table keeps its first rows (`truncated`
     in the report); a smaller one is an error.
