@@ -4,7 +4,7 @@ Side venv: the first run creates one under ~/.cache/acot/lerobot-venv (override 
 Python 3.12 (pyenv's 3.12.1, or --python), `pip install 'lerobot[pi]==0.6.1'` (the `pi` extra is what LeRobot's
 pi0 / pi0.5 policies need: transformers>=5.4,<5.6 and scipy; it pulls torch 2.11 with CUDA wheels, ~5 GB, and runs
 on CPU). The script then re-runs itself inside the side venv, where LeRobot's `PI05Policy` is built at the fixture
-geometry (the one scripts/openpi_golden.py uses), and writes:
+geometry and on the inputs of scripts/openpi_golden.py, and writes:
 
     config.json          LeRobot's PI05Config, as its save_pretrained writes it
     model.safetensors    LeRobot's state dict, as its save_pretrained writes it (`model.` + openpi's names)
@@ -36,29 +36,42 @@ What is patched around LeRobot (its model code itself runs unchanged):
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from openpi_golden import _run, fixture_config, fixture_overrides, randomize  # noqa: E402
+import sidevenv  # noqa: E402  (the side venv, meta.json and the re-run inside the venv)
+
+# openpi_golden.py's geometry, inputs and model-level golden: LeRobot's pi05 is a port of openpi's PyTorch pi0.5.
+from openpi_golden import (  # noqa: E402
+    BATCH,
+    GEMMA_SIZES,
+    NUM_STEPS,
+    SEED,
+    fixture_config,
+    fixture_inputs,
+    fixture_overrides,
+    golden_tensors,
+    randomize,
+    record_passes,
+    resize_constructors,
+    save_golden,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
-DEFAULT_VENV = Path(os.environ.get("ACOT_LEROBOT_VENV", Path.home() / ".cache" / "acot" / "lerobot-venv"))
+DEFAULT_VENV = sidevenv.default_venv("ACOT_LEROBOT_VENV", "lerobot-venv")
 DEFAULT_OUT = ROOT / "tests" / "fixtures" / "lerobot_pi05_tiny"
 LEROBOT = "0.6.1"
-SEED = 0
-NUM_STEPS = 10
-BATCH = 2
 PACKAGES = ("lerobot", "torch", "transformers", "safetensors", "huggingface_hub", "numpy")
 
 
 # ------------------------------------------------------------------------------------------------ outer: setup
 def find_python312() -> str:
     try:
-        root = _run(["pyenv", "root"])
+        root = sidevenv.run(["pyenv", "root"])
     except (subprocess.CalledProcessError, FileNotFoundError):
         root = str(Path.home() / ".pyenv")
     candidate = Path(root) / "versions" / "3.12.1" / "bin" / "python"
@@ -66,48 +79,25 @@ def find_python312() -> str:
         return str(candidate)
     for name in ("python3.12", "python3.13"):
         try:
-            return _run(["which", name])
+            return sidevenv.run(["which", name])
         except subprocess.CalledProcessError:
             continue
     raise SystemExit("lerobot >= 0.5 needs Python >= 3.12: none found; pass --python")
 
 
-def ensure_venv(venv: Path, python: str | None) -> Path:
-    exe = venv / "bin" / "python"
-    if not exe.exists():
-        _run([python or find_python312(), "-m", "venv", str(venv)])
-    try:
-        _run([str(exe), "-c", f"import lerobot.policies.pi05, importlib.metadata as m; "
-                              f"assert m.version('lerobot') == '{LEROBOT}'"])  # fmt: skip
-    except subprocess.CalledProcessError:
-        _run([str(exe), "-m", "pip", "install", "-q", f"lerobot[pi]=={LEROBOT}"])
-    return exe
-
-
 def outer(args: argparse.Namespace) -> None:
-    import time
-
     start = time.perf_counter()
-    venv = Path(args.venv).expanduser()
-    venv.parent.mkdir(parents=True, exist_ok=True)
-    python = ensure_venv(venv, args.python)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    overrides = {k: v.__dict__ if hasattr(v, "__dict__") else v for k, v in fixture_overrides().items()}
-    meta = {
-        "what": "LeRobot PI05Policy (fp32) on seeded random weights, saved by its save_pretrained; made by "
+    check = f"import lerobot.policies.pi05, importlib.metadata as m; assert m.version('lerobot') == '{LEROBOT}'"
+    python = sidevenv.ensure_venv(Path(args.venv).expanduser(), check, [f"lerobot[pi]=={LEROBOT}"],
+                                  python=lambda: args.python or find_python312())  # fmt: skip
+    meta = sidevenv.fixture_meta(
+        "LeRobot PI05Policy (fp32) on seeded random weights, saved by its save_pretrained; made by "
         "scripts/lerobot_golden.py",
-        "config": fixture_config().to_dict(),
-        "overrides_of_make_config_pi05_tiny": overrides,
-        "num_steps": NUM_STEPS,
-        "seed": SEED,
-        "batch": BATCH,
-    }
-    (out / "meta.json").write_text(json.dumps(meta, indent=1) + "\n")
-    env = dict(os.environ, HF_HUB_OFFLINE="1", TRANSFORMERS_OFFLINE="1")
-    subprocess.run([str(python), __file__, "--inner", "--out", str(out)], check=True, env=env)
-    sizes = {p.name: p.stat().st_size for p in sorted(out.iterdir())}
-    print(f"wrote {out}: {sizes} ({sum(sizes.values()) / 1e6:.2f} MB) in {time.perf_counter() - start:.1f} s")
+        fixture_config(), "pi05", fixture_overrides(), num_steps=NUM_STEPS, seed=SEED, batch=BATCH,
+    )  # fmt: skip
+    out = Path(args.out)
+    sidevenv.run_inner(python, __file__, out, meta, dict(os.environ, HF_HUB_OFFLINE="1", TRANSFORMERS_OFFLINE="1"))
+    sidevenv.report(out, start)
 
 
 # ------------------------------------------------------------------------------------------------ inner: LeRobot
@@ -115,34 +105,15 @@ def patch_lerobot(cfg: dict) -> None:
     """Fixture sizes for LeRobot's pi05 (see the module docstring)."""
     import lerobot.policies.pi05.modeling_pi05 as pi05
 
-    llm, expert, vision = cfg["llm"], cfg["head_expert"], cfg["vision"]
-    keys = ("width", "depth", "mlp_dim", "num_heads", "num_kv_heads", "head_dim")
-    sizes = {"gemma_2b": llm, "gemma_300m": expert}
+    sizes = {"gemma_2b": cfg["llm"], "gemma_300m": cfg["head_expert"]}
 
     def get_gemma_config(variant: str):
         if variant not in sizes:
             raise ValueError(f"lerobot_golden: variant {variant!r} is not one of the fixture's {sorted(sizes)}")
-        return pi05.GemmaConfig(**{k: sizes[variant][k] for k in keys})
-
-    real_paligemma, real_gemma = pi05.PaliGemmaForConditionalGenerationWithPiGemma, pi05.PiGemmaForCausalLM
-
-    def paligemma(config):
-        v = config.vision_config
-        v.hidden_size, v.intermediate_size = vision["width"], vision["mlp_dim"]
-        v.num_hidden_layers, v.num_attention_heads = vision["depth"], vision["num_heads"]
-        v.patch_size, v.image_size = vision["patch_size"], vision["image_size"]
-        v.projection_dim = llm["width"]
-        config.text_config.vocab_size = llm["vocab_size"]
-        config._vocab_size = llm["vocab_size"]  # noqa: SLF001
-        return real_paligemma(config=config)
-
-    def gemma(config):
-        config.vocab_size = llm["vocab_size"]  # only sizes the expert's unused lm_head
-        return real_gemma(config=config)
+        return pi05.GemmaConfig(**{k: sizes[variant][k] for k in GEMMA_SIZES})
 
     pi05.get_gemma_config = get_gemma_config
-    pi05.PaliGemmaForConditionalGenerationWithPiGemma = paligemma
-    pi05.PiGemmaForCausalLM = gemma
+    resize_constructors(pi05, "PaliGemmaForConditionalGenerationWithPiGemma", "PiGemmaForCausalLM", cfg)
 
 
 def build_policy(cfg: dict):
@@ -176,12 +147,12 @@ def build_policy(cfg: dict):
 def inner(args: argparse.Namespace) -> None:
     import importlib.metadata
 
-    import safetensors.torch
+    import safetensors
     import torch
 
     torch.set_num_threads(1)
     out = Path(args.out)
-    meta = json.loads((out / "meta.json").read_text())
+    meta = sidevenv.read_meta(out)
     cfg = meta["config"]
     patch_lerobot(cfg)
     torch.manual_seed(SEED)
@@ -192,94 +163,44 @@ def inner(args: argparse.Namespace) -> None:
     pg = model.paligemma_with_expert.paligemma
     tied = pg.lm_head.weight.data_ptr() == pg.model.language_model.embed_tokens.weight.data_ptr()
 
+    # Model level: PI05Pytorch on images in [-1, 1], per-sample image masks, padded tokens.
     keys = cfg["image_keys"]
-    b, size, horizon, adim = BATCH, cfg["vision"]["image_size"], cfg["head"]["horizon"], cfg["action_dim"]
-    length, vocab = cfg["max_token_len"], cfg["llm"]["vocab_size"]
-    pixels = {k: torch.rand(b, 3, size, size, generator=gen) for k in keys}  # [0, 1], as LeRobot's datasets give
-    images = {k: v * 2.0 - 1.0 for k, v in pixels.items()}  # what its _preprocess_images makes of them
-    image_masks = {k: torch.ones(b, dtype=torch.bool) for k in keys}
-    image_masks[keys[-1]][1] = False  # model level: sample 1 lacks its last camera
-    valid = torch.tensor([length - 2, length // 2])
-    token_mask = torch.arange(length)[None, :] < valid[:, None]
-    tokens = torch.randint(1, vocab, (b, length), generator=gen) * token_mask  # padding id 0, as tokenizers pad
-    actions = torch.randn(b, horizon, adim, generator=gen)
-    noise = torch.randn(b, horizon, adim, generator=gen)
-    time = torch.tensor([0.3, 0.85])
-    sample_noise = torch.randn(b, horizon, adim, generator=gen)
-
-    velocities: list[torch.Tensor] = []
-    model.action_out_proj.register_forward_hook(lambda mod, inp, output: velocities.append(output.detach().clone()))
-    caches = []
-    pwe = model.paligemma_with_expert
-    joint_forward = pwe.forward
-
-    def forward(*a, **kw):
-        result = joint_forward(*a, **kw)
-        if kw["inputs_embeds"][1] is None:  # the prefill of sample_actions: its key/value cache
-            caches.append([(k.clone(), v.clone()) for k, v, *_ in result[1]])
-        return result
-
-    pwe.forward = forward
-    image_list, mask_list = [images[k] for k in keys], [image_masks[k] for k in keys]
+    x = fixture_inputs(cfg, gen)  # pixels in [0, 1] as LeRobot's datasets give; images as _preprocess_images maps them
+    velocities, prefills = record_passes(model)
+    image_list, mask_list = [x["images"][k] for k in keys], [x["image_masks"][k] for k in keys]
     with torch.no_grad():
-        loss = model.forward(image_list, mask_list, tokens, token_mask, actions, noise, time)
+        loss = model.forward(image_list, mask_list, x["tokens"], x["token_mask"], x["actions"], x["noise"], x["time"])
     (v_t,) = velocities
     velocities.clear()
-    sampled = model.sample_actions(image_list, mask_list, tokens, token_mask, noise=sample_noise.clone(),
-                                   num_steps=NUM_STEPS)  # fmt: skip
-    if len(velocities) != NUM_STEPS or len(caches) != 1:
-        raise RuntimeError(f"expected {NUM_STEPS} denoising steps and 1 prefill: {len(velocities)}, {len(caches)}")
-    sample_velocities = torch.stack(velocities, dim=1)  # "b step t a"
-    cache = caches[0]
+    sampled = model.sample_actions(image_list, mask_list, x["tokens"], x["token_mask"],
+                                   noise=x["sample_noise"].clone(), num_steps=NUM_STEPS)  # fmt: skip
+    golden = golden_tensors(cfg, x, v_t, loss, sampled, velocities, prefills)
+    golden |= {f"pixels.{k}": v for k, v in x["pixels"].items()}
 
     # Policy level: LeRobot's public entry points on a batch of its own keys (every camera present).
-    batch = {f"observation.images.{k}": pixels[k] for k in keys}
-    batch |= {"observation.language.tokens": tokens, "observation.language.attention_mask": token_mask}
+    batch = {f"observation.images.{k}": x["pixels"][k] for k in keys}
+    batch |= {"observation.language.tokens": x["tokens"], "observation.language.attention_mask": x["token_mask"]}
     velocities.clear()
     policy.reset()
-    policy_actions = policy.predict_action_chunk(batch, noise=sample_noise.clone())
-    model.sample_noise = lambda shape, device: noise.clone()
-    model.sample_time = lambda bsize, device: time.clone()
+    policy_actions = policy.predict_action_chunk(batch, noise=x["sample_noise"].clone())
+    model.sample_noise = lambda shape, device: x["noise"].clone()
+    model.sample_time = lambda bsize, device: x["time"].clone()
     velocities.clear()
     with torch.no_grad():
-        policy_loss, _ = policy.forward(batch | {"action": actions}, reduction="none")
+        policy_loss, _ = policy.forward(batch | {"action": x["actions"]}, reduction="none")
     (policy_v_t,) = velocities
     del model.sample_noise, model.sample_time
-
-    golden = {f"images.{k}": v for k, v in images.items()}
-    golden |= {f"pixels.{k}": v for k, v in pixels.items()}
-    golden |= {f"image_masks.{k}": v for k, v in image_masks.items()}
-    golden |= {
-        "tokens": tokens,
-        "token_mask": token_mask,
-        "actions": actions,
-        "noise": noise,
-        "time": time,
-        "x_t": time[:, None, None] * noise + (1 - time[:, None, None]) * actions,  # as LeRobot's forward forms it
-        "v_t": v_t,
-        "loss": loss,
-        "sample_noise": sample_noise,
-        "sample_actions": sampled,
-        "sample_velocities": sample_velocities,
-        "policy_actions": policy_actions,
-        "policy_v_t": policy_v_t,
-        "policy_loss": policy_loss,
-    }
-    for i, (k, v) in enumerate(cache):
-        golden[f"prefix_keys.{i}"], golden[f"prefix_values.{i}"] = k, v
-    if len(cache) != cfg["llm"]["depth"]:
-        raise RuntimeError(f"prefill cache has {len(cache)} layers, the VLM {cfg['llm']['depth']}")
-    golden = {k: v.detach().contiguous() for k, v in golden.items()}
+    golden |= {"policy_actions": policy_actions, "policy_v_t": policy_v_t, "policy_loss": policy_loss}
 
     policy.save_pretrained(out)  # LeRobot's own writer: config.json + model.safetensors
-    safetensors.torch.save_file(golden, str(out / "golden.safetensors"))
+    save_golden(golden, out)
 
     # LeRobot must read its own save back to the same policy (with the same patched sizes).
     from lerobot.policies.pi05.modeling_pi05 import PI05Policy
 
     again = PI05Policy.from_pretrained(str(out), local_files_only=True).eval()
     again.reset()
-    again_actions = again.predict_action_chunk(batch, noise=sample_noise.clone())
+    again_actions = again.predict_action_chunk(batch, noise=x["sample_noise"].clone())
     if not torch.equal(again_actions, policy_actions):
         diff = (again_actions - policy_actions).abs().max().item()
         raise RuntimeError(f"LeRobot's from_pretrained of its own save predicts other actions (max |diff| {diff})")
@@ -292,15 +213,12 @@ def inner(args: argparse.Namespace) -> None:
         "policy_level_inputs": "pixels.<camera> in [0, 1] under observation.images.<camera> (images.<camera> = "
         "pixels * 2 - 1), every camera present; tokens / token_mask as observation.language.*",
     }
-    (out / "meta.json").write_text(json.dumps(meta, indent=1) + "\n")
+    sidevenv.write_meta(out, meta)
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--venv", default=str(DEFAULT_VENV), help="side venv (created if missing)")
+    parser = sidevenv.arguments(__doc__, DEFAULT_VENV, DEFAULT_OUT)
     parser.add_argument("--python", default=None, help="Python >= 3.12 for a new side venv (default pyenv 3.12.1)")
-    parser.add_argument("--out", default=str(DEFAULT_OUT), help="fixture folder")
-    parser.add_argument("--inner", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
     (inner if args.inner else outer)(args)
 

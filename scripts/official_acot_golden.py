@@ -36,19 +36,19 @@ What is set around the official code (its model code runs unchanged):
 from __future__ import annotations
 
 import argparse
-import json
 import os
-import shutil
 import subprocess
 import sys
-import tarfile
 import tempfile
 import time
 from pathlib import Path
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import sidevenv  # noqa: E402  (the side venv, the extraction, meta.json and the re-run inside the venv)
+
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_OFFICIAL = "/work/.mirror/AgibotTech+ACoT-VLA/repo"
-DEFAULT_VENV = Path(os.environ.get("ACOT_OFFICIAL_VENV", Path.home() / ".cache" / "acot" / "official-acot-venv"))
+DEFAULT_VENV = sidevenv.default_venv("ACOT_OFFICIAL_VENV", "official-acot-venv")
 DEFAULT_OUT = ROOT / "tests" / "fixtures" / "official_acot_tiny"
 # The official pyproject / uv overrides; all install as CPU wheels on Python 3.11.
 PINS = {"jax": "0.5.3", "jaxlib": "0.5.3", "flax": "0.10.2", "jaxtyping": "0.2.36", "beartype": "0.19.0",
@@ -115,58 +115,18 @@ def fixture_config():
 
 
 # ------------------------------------------------------------------------------------------------ outer: setup
-def _run(cmd: list[str], **kwargs) -> str:
-    print("+", " ".join(str(c) for c in cmd), flush=True)
-    return subprocess.run(cmd, check=True, text=True, stdout=subprocess.PIPE, **kwargs).stdout.strip()
-
-
-def _is_bare_git(path: Path) -> bool:
-    return (path / "HEAD").is_file() and (path / "objects").is_dir() and not (path / "src").exists()
-
-
 def extract_official(source: Path, dest_root: Path) -> tuple[Path, str]:
     """The official model modules from a bare git dir or a checkout -> (src dir for PYTHONPATH, commit)."""
-    if _is_bare_git(source):
-        commit = _run(["git", "--git-dir", str(source), "rev-parse", "HEAD"])
-        dest = dest_root / f"official-acot-{commit[:12]}"
-        if not all((dest / f).is_file() for f in OFFICIAL_FILES):
-            with tempfile.TemporaryDirectory() as tmp:
-                archive = Path(tmp) / "official.tar"
-                _run(["git", "--git-dir", str(source), "archive", "-o", str(archive), commit, *OFFICIAL_FILES])
-                with tarfile.open(archive) as tar:
-                    tar.extractall(dest, filter="data")
-    else:
-        missing = [f for f in OFFICIAL_FILES if not (source / f).is_file()]
-        if missing:
-            raise SystemExit(f"--official {source}: neither a bare git dir nor a checkout with {missing}")
-        try:
-            commit = _run(["git", "-C", str(source), "rev-parse", "HEAD"])
-            if _run(["git", "-C", str(source), "status", "--porcelain", "--", *OFFICIAL_FILES]):
-                commit += "-dirty"
-        except (subprocess.CalledProcessError, FileNotFoundError):
-            commit = "unknown"
-        dest = dest_root / f"official-acot-{commit[:12]}"
-        shutil.rmtree(dest, ignore_errors=True)
-        for f in OFFICIAL_FILES:
-            (dest / f).parent.mkdir(parents=True, exist_ok=True)
-            shutil.copy2(source / f, dest / f)
+    dest, commit = sidevenv.extract(source, dest_root, "official-acot", OFFICIAL_FILES, option="--official")
     return dest / "src", commit
 
 
 def ensure_venv(venv: Path) -> Path:
     """-> the side venv's python, with the pinned JAX stack installed (by package name)."""
-    python = venv / "bin" / "python"
-    if not python.exists():
-        venv.parent.mkdir(parents=True, exist_ok=True)
-        _run(["python3.11", "-m", "venv", str(venv)])
     check = ("import importlib.metadata as m, sys; pins = " + repr(PINS) + "; import einops, augmax, matplotlib, "
              "safetensors, typing_extensions; bad = {k: m.version(k) for k in pins if m.version(k) != pins[k]}; "
              "sys.exit(f'version mismatch: {bad}' if bad else 0)")  # fmt: skip
-    try:
-        _run([str(python), "-c", check])
-    except subprocess.CalledProcessError:
-        _run([str(python), "-m", "pip", "install", "-q", *(f"{k}=={v}" for k, v in PINS.items()), *EXTRA])
-    return python
+    return sidevenv.ensure_venv(venv, check, [*(f"{k}=={v}" for k, v in PINS.items()), *EXTRA])
 
 
 def side_env(official_src: Path) -> dict:
@@ -176,37 +136,25 @@ def side_env(official_src: Path) -> dict:
 def outer(args: argparse.Namespace) -> None:
     start = time.perf_counter()
     venv = Path(args.venv).expanduser()
-    venv.parent.mkdir(parents=True, exist_ok=True)
     python = ensure_venv(venv)
     official_src, commit = extract_official(Path(args.official), venv.parent)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    cfg = fixture_config()
-    overrides = {k: v.__dict__ if hasattr(v, "__dict__") else v for k, v in fixture_overrides().items()}
-    meta = {
-        "what": "official ACoT-VLA ACOT_VLA (JAX, pi05=True, fp32) on seeded random weights, by "
+    meta = sidevenv.fixture_meta(
+        "official ACoT-VLA ACOT_VLA (JAX, pi05=True, fp32) on seeded random weights, by "
         "scripts/official_acot_golden.py",
-        "config": cfg.to_dict(),
-        "overrides_of_make_config_acot_tiny": overrides,
-        "official_commit": commit,
-        "num_steps": NUM_STEPS,
-        "seed": SEED,
-        "batch": BATCH,
-    }
-    (out / "meta.json").write_text(json.dumps(meta, indent=1) + "\n")
-    cmd = [str(python), __file__, "--inner", "--out", str(out)]
+        fixture_config(), "acot", fixture_overrides(), official_commit=commit, num_steps=NUM_STEPS, seed=SEED,
+        batch=BATCH,
+    )  # fmt: skip
+    out = Path(args.out)
     with tempfile.TemporaryDirectory() as tmp:
-        if args.check_convert:
-            cmd += ["--orbax", str(Path(tmp) / "params")]
-        subprocess.run(cmd, check=True, env=side_env(official_src))
+        orbax = ["--orbax", str(Path(tmp) / "params")] if args.check_convert else []
+        sidevenv.run_inner(python, __file__, out, meta, side_env(official_src), *orbax)
         if args.check_convert:
             converted = Path(tmp) / "converted.safetensors"
             subprocess.run([str(python), str(Path(__file__).with_name("convert_official_acot.py")),
                             str(Path(tmp) / "params"), str(converted), "--inner"], check=True,
                            env=side_env(official_src))  # fmt: skip
             check_same_tensors(out / "params.safetensors", converted)
-    sizes = {p.name: p.stat().st_size for p in sorted(out.iterdir())}
-    print(f"wrote {out}: {sizes} ({sum(sizes.values()) / 1e6:.2f} MB) in {time.perf_counter() - start:.1f} s")
+    sidevenv.report(out, start)
 
 
 def check_same_tensors(a: Path, b: Path) -> None:
@@ -350,7 +298,7 @@ def inner(args: argparse.Namespace) -> None:
     from safetensors.numpy import save_file
 
     out = Path(args.out)
-    meta = json.loads((out / "meta.json").read_text())
+    meta = sidevenv.read_meta(out)
     cfg = meta["config"]
     acot_vla, kwargs = patch_official(cfg)
     config = acot_vla.ACOTConfig(**kwargs)
@@ -465,8 +413,7 @@ def inner(args: argparse.Namespace) -> None:
     save_file({k: np.array(v, order="C") for k, v in flat.items()}, str(out / "params.safetensors"),
               metadata={"format": "official ACoT-VLA params, '/'-joined flax paths"})  # fmt: skip
     save_file(golden, str(out / "golden.safetensors"))
-    meta |= {"jax": jax.__version__, "flax": flax.__version__, "numpy": np.__version__}
-    (out / "meta.json").write_text(json.dumps(meta, indent=1) + "\n")
+    sidevenv.write_meta(out, meta | {"jax": jax.__version__, "flax": flax.__version__, "numpy": np.__version__})
     if args.orbax:
         save_orbax(flat, Path(args.orbax))
 
@@ -482,13 +429,10 @@ def save_orbax(flat: dict, path: Path) -> None:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = sidevenv.arguments(__doc__, DEFAULT_VENV, DEFAULT_OUT)
     parser.add_argument("--official", default=DEFAULT_OFFICIAL, help="official ACoT-VLA checkout or bare git dir")
-    parser.add_argument("--venv", default=str(DEFAULT_VENV), help="side venv (created if missing)")
-    parser.add_argument("--out", default=str(DEFAULT_OUT), help="fixture folder")
     parser.add_argument("--check-convert", action="store_true", help="also round-trip the params through orbax and "
                         "scripts/convert_official_acot.py")  # fmt: skip
-    parser.add_argument("--inner", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--orbax", default="", help=argparse.SUPPRESS)
     args = parser.parse_args()
     (inner if args.inner else outer)(args)

@@ -27,24 +27,26 @@ What is patched around openpi (its model code itself runs unchanged):
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import shutil
-import subprocess
 import sys
-import tarfile
-import tempfile
+import time
 from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import sidevenv  # noqa: E402  (the side venv, the extraction, meta.json and the re-run inside the venv)
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_OPENPI = "/work/.mirror/Physical-Intelligence+openpi/repo"
-DEFAULT_VENV = Path(os.environ.get("ACOT_OPENPI_VENV", Path.home() / ".cache" / "acot" / "openpi-venv"))
+DEFAULT_VENV = sidevenv.default_venv("ACOT_OPENPI_VENV", "openpi-venv")
 DEFAULT_OUT = ROOT / "tests" / "fixtures" / "openpi_pi05_tiny"
+MODELS_PYTORCH = "src/openpi/models_pytorch"
 TRANSFORMERS = "4.53.2"
 TORCH = "2.13.0"
 SEED = 0
 NUM_STEPS = 10
 BATCH = 2
+GEMMA_SIZES = ("width", "depth", "mlp_dim", "num_heads", "num_kv_heads", "head_dim")
 
 
 # ------------------------------------------------------------------------------------------------ fixture config
@@ -74,39 +76,11 @@ def fixture_config():
 
 
 # ------------------------------------------------------------------------------------------------ outer: setup
-def _run(cmd: list[str], **kwargs) -> str:
-    print("+", " ".join(str(c) for c in cmd), flush=True)
-    return subprocess.run(cmd, check=True, text=True, stdout=subprocess.PIPE, **kwargs).stdout.strip()
-
-
-def _is_bare_git(path: Path) -> bool:
-    return (path / "HEAD").is_file() and (path / "objects").is_dir() and not (path / "src").exists()
-
-
 def extract_openpi(source: Path, dest_root: Path) -> tuple[Path, str]:
-    """openpi's models_pytorch (and transformers_replace) from a checkout or a bare git dir -> (src dir, commit)."""
-    if _is_bare_git(source):
-        commit = _run(["git", "--git-dir", str(source), "rev-parse", "HEAD"])
-        dest = dest_root / f"openpi-{commit[:12]}"
-        if not (dest / "src" / "openpi" / "models_pytorch" / "pi0_pytorch.py").is_file():
-            with tempfile.TemporaryDirectory() as tmp:
-                archive = Path(tmp) / "openpi.tar"
-                _run(["git", "--git-dir", str(source), "archive", "-o", str(archive), commit,
-                      "src/openpi/models_pytorch"])  # fmt: skip
-                with tarfile.open(archive) as tar:
-                    tar.extractall(dest, filter="data")
-    else:
-        if not (source / "src" / "openpi" / "models_pytorch" / "pi0_pytorch.py").is_file():
-            raise SystemExit(f"--openpi {source}: neither a bare git dir nor a checkout with src/openpi/models_pytorch")
-        try:
-            commit = _run(["git", "-C", str(source), "rev-parse", "HEAD"])
-            if _run(["git", "-C", str(source), "status", "--porcelain", "src/openpi/models_pytorch"]):
-                commit += "-dirty"
-        except (subprocess.CalledProcessError, FileNotFoundError):
-            commit = "unknown"
-        dest = dest_root / f"openpi-{commit[:12]}"
-        shutil.rmtree(dest, ignore_errors=True)
-        shutil.copytree(source / "src" / "openpi" / "models_pytorch", dest / "src" / "openpi" / "models_pytorch")
+    """openpi's models_pytorch (and transformers_replace) from a checkout or a bare git dir, with the shims of the
+    JAX modules it imports -> (src dir for PYTHONPATH, commit)."""
+    dest, commit = sidevenv.extract(source, dest_root, "openpi", [MODELS_PYTORCH],
+                                    needed=[f"{MODELS_PYTORCH}/pi0_pytorch.py"], option="--openpi")  # fmt: skip
     write_shims(dest / "src" / "openpi")
     return dest / "src", commit
 
@@ -152,22 +126,19 @@ def write_shims(pkg: Path) -> None:
 
 
 def ensure_venv(venv: Path, openpi_src: Path, commit: str) -> Path:
-    python = venv / "bin" / "python"
-    if not python.exists():
-        _run(["python3.11", "-m", "venv", str(venv)])
-    try:
-        check = (f"import torch, transformers, numpy, safetensors; assert torch.__version__.split('+')[0] == "
-                 f"'{TORCH}' and transformers.__version__ == '{TRANSFORMERS}'")  # fmt: skip
-        _run([str(python), "-c", check])
-    except subprocess.CalledProcessError:
-        _run([str(python), "-m", "pip", "install", "-q", f"torch=={TORCH}", f"transformers=={TRANSFORMERS}",
-              "numpy", "safetensors"])  # fmt: skip
-    site = Path(_run([str(python), "-c", "import os, transformers; print(os.path.dirname(transformers.__file__))"]))
+    """-> the side venv's python: the pinned torch / transformers, with this openpi's transformers_replace over it."""
+    check = (f"import torch, transformers, numpy, safetensors; assert torch.__version__.split('+')[0] == "
+             f"'{TORCH}' and transformers.__version__ == '{TRANSFORMERS}'")  # fmt: skip
+    python = sidevenv.ensure_venv(venv, check, [f"torch=={TORCH}", f"transformers=={TRANSFORMERS}", "numpy",
+                                                "safetensors"])  # fmt: skip
+    site = Path(
+        sidevenv.run([str(python), "-c", "import os, transformers; print(os.path.dirname(transformers.__file__))"])
+    )
     marker = venv / ".openpi-transformers-replace"
     if not marker.is_file() or marker.read_text() != commit:
         if marker.is_file():  # another openpi's files were copied over it: start from a clean transformers
-            _run([str(python), "-m", "pip", "install", "-q", "--force-reinstall", "--no-deps",
-                  f"transformers=={TRANSFORMERS}"])  # fmt: skip
+            sidevenv.run([str(python), "-m", "pip", "install", "-q", "--force-reinstall", "--no-deps",
+                          f"transformers=={TRANSFORMERS}"])  # fmt: skip
         replace = openpi_src / "openpi" / "models_pytorch" / "transformers_replace"
         shutil.copytree(replace, site, dirs_exist_ok=True)
         marker.write_text(commit)
@@ -175,34 +146,23 @@ def ensure_venv(venv: Path, openpi_src: Path, commit: str) -> Path:
 
 
 def outer(args: argparse.Namespace) -> None:
-    import time
-
     start = time.perf_counter()
     venv = Path(args.venv).expanduser()
-    venv.parent.mkdir(parents=True, exist_ok=True)
     openpi_src, commit = extract_openpi(Path(args.openpi), venv)
     python = ensure_venv(venv, openpi_src, commit)
+    meta = sidevenv.fixture_meta(
+        "openpi PI0Pytorch (pi05=True, fp32) on seeded random weights, made by scripts/openpi_golden.py",
+        fixture_config(), "pi05", fixture_overrides(), openpi_commit=commit, num_steps=NUM_STEPS, seed=SEED,
+        batch=BATCH,
+    )  # fmt: skip
     out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    cfg = fixture_config()
-    overrides = {k: v.__dict__ if hasattr(v, "__dict__") else v for k, v in fixture_overrides().items()}
-    meta = {
-        "what": "openpi PI0Pytorch (pi05=True, fp32) on seeded random weights, made by scripts/openpi_golden.py",
-        "config": cfg.to_dict(),
-        "overrides_of_make_config_pi05_tiny": overrides,
-        "openpi_commit": commit,
-        "num_steps": NUM_STEPS,
-        "seed": SEED,
-        "batch": BATCH,
-    }
-    (out / "meta.json").write_text(json.dumps(meta, indent=1) + "\n")
-    env = dict(os.environ, PYTHONPATH=str(openpi_src))
-    subprocess.run([str(python), __file__, "--inner", "--out", str(out)], check=True, env=env)
-    sizes = {p.name: p.stat().st_size for p in sorted(out.iterdir())}
-    print(f"wrote {out}: {sizes} ({sum(sizes.values()) / 1e6:.2f} MB) in {time.perf_counter() - start:.1f} s")
+    sidevenv.run_inner(python, __file__, out, meta, dict(os.environ, PYTHONPATH=str(openpi_src)))
+    sidevenv.report(out, start)
 
 
 # ------------------------------------------------------------------------------------------------ inner: openpi
+# randomize, resize_constructors, fixture_inputs, record_passes, golden_tensors and save_golden serve lerobot_golden.py:
+# LeRobot's pi05 is a port of this PyTorch model, built there at the same geometry on the same inputs.
 def randomize(model, generator) -> None:
     """Non-trivial values everywhere: no norm is identity, no adaRMS Dense is zero, no bias is zero."""
     import torch
@@ -234,22 +194,13 @@ def randomize(model, generator) -> None:
             p.copy_(value.to(p.dtype))
 
 
-def build_openpi(cfg: dict):
-    import types
+def resize_constructors(module, paligemma: str, gemma: str, cfg: dict) -> None:
+    """PaliGemmaWithExpertModel hard-codes the vocab (257152) and SigLIP So400m/14: wrap the two transformers
+    constructors it calls (module.<paligemma>, module.<gemma>) so that their configs get the fixture's sizes first."""
+    llm, vision = cfg["llm"], cfg["vision"]
+    real_paligemma, real_gemma = getattr(module, paligemma), getattr(module, gemma)
 
-    import openpi.models.gemma as gemma_shim
-    import openpi.models_pytorch.gemma_pytorch as gemma_pytorch
-    import openpi.models_pytorch.pi0_pytorch as pi0_pytorch
-    import openpi.models_pytorch.preprocessing_pytorch as preprocessing
-
-    llm, expert, vision = cfg["llm"], cfg["head_expert"], cfg["vision"]
-    keys = ("width", "depth", "mlp_dim", "num_heads", "num_kv_heads", "head_dim")
-    gemma_shim.VARIANTS["acot_fixture_llm"] = gemma_shim.Config(**{k: llm[k] for k in keys})
-    gemma_shim.VARIANTS["acot_fixture_expert"] = gemma_shim.Config(**{k: expert[k] for k in keys})
-
-    real_paligemma, real_gemma = gemma_pytorch.PaliGemmaForConditionalGeneration, gemma_pytorch.GemmaForCausalLM
-
-    def paligemma(config):
+    def make_paligemma(config):
         v = config.vision_config
         v.hidden_size, v.intermediate_size = vision["width"], vision["mlp_dim"]
         v.num_hidden_layers, v.num_attention_heads = vision["depth"], vision["num_heads"]
@@ -259,12 +210,25 @@ def build_openpi(cfg: dict):
         config._vocab_size = llm["vocab_size"]  # noqa: SLF001
         return real_paligemma(config=config)
 
-    def gemma(config):
+    def make_gemma(config):
         config.vocab_size = llm["vocab_size"]  # only sizes the expert's unused lm_head
         return real_gemma(config=config)
 
-    gemma_pytorch.PaliGemmaForConditionalGeneration = paligemma
-    gemma_pytorch.GemmaForCausalLM = gemma
+    setattr(module, paligemma, make_paligemma)
+    setattr(module, gemma, make_gemma)
+
+
+def build_openpi(cfg: dict):
+    import types
+
+    import openpi.models.gemma as gemma_shim
+    import openpi.models_pytorch.gemma_pytorch as gemma_pytorch
+    import openpi.models_pytorch.pi0_pytorch as pi0_pytorch
+    import openpi.models_pytorch.preprocessing_pytorch as preprocessing
+
+    gemma_shim.VARIANTS["acot_fixture_llm"] = gemma_shim.Config(**{k: cfg["llm"][k] for k in GEMMA_SIZES})
+    gemma_shim.VARIANTS["acot_fixture_expert"] = gemma_shim.Config(**{k: cfg["head_expert"][k] for k in GEMMA_SIZES})
+    resize_constructors(gemma_pytorch, "PaliGemmaForConditionalGeneration", "GemmaForCausalLM", cfg)
     config = types.SimpleNamespace(
         pi05=True,
         paligemma_variant="acot_fixture_llm",
@@ -275,7 +239,7 @@ def build_openpi(cfg: dict):
         pytorch_compile_mode=None,
     )
     model = pi0_pytorch.PI0Pytorch(config).eval()
-    size = vision["image_size"]
+    size = cfg["vision"]["image_size"]
 
     def preprocess(observation, *, train=True):
         del train  # augmentations are the data pipeline's, and random
@@ -289,6 +253,86 @@ def build_openpi(cfg: dict):
     return model
 
 
+def fixture_inputs(cfg: dict, gen) -> dict:
+    """The fixed inputs, drawn from gen in this order: pixels in [0, 1] per camera (images = pixels * 2 - 1, the
+    model's range), image masks (sample 1 lacks its last camera), tokens padded with id 0 as tokenizers pad, with
+    their mask, actions, the training noise and time, and the sampling noise."""
+    import torch
+
+    keys = cfg["image_keys"]
+    b, size, horizon, adim = BATCH, cfg["vision"]["image_size"], cfg["head"]["horizon"], cfg["action_dim"]
+    length, vocab = cfg["max_token_len"], cfg["llm"]["vocab_size"]
+    pixels = {k: torch.rand(b, 3, size, size, generator=gen) for k in keys}
+    image_masks = {k: torch.ones(b, dtype=torch.bool) for k in keys}
+    image_masks[keys[-1]][1] = False
+    valid = torch.tensor([length - 2, length // 2])
+    token_mask = torch.arange(length)[None, :] < valid[:, None]
+    return {
+        "pixels": pixels,
+        "images": {k: v * 2.0 - 1.0 for k, v in pixels.items()},
+        "image_masks": image_masks,
+        "tokens": torch.randint(1, vocab, (b, length), generator=gen) * token_mask,
+        "token_mask": token_mask,
+        "actions": torch.randn(b, horizon, adim, generator=gen),
+        "noise": torch.randn(b, horizon, adim, generator=gen),
+        "time": torch.tensor([0.3, 0.85]),
+        "sample_noise": torch.randn(b, horizon, adim, generator=gen),
+    }
+
+
+def record_passes(model) -> tuple[list, list]:
+    """Hooks on a PI0Pytorch / PI05Pytorch -> (velocities, prefills), lists that fill as the model runs: every
+    output of action_out_proj, and the per-layer (keys, values) of every prefix-only pass of the joint model (the
+    prefill of sample_actions), copied when made."""
+    velocities, prefills = [], []
+    model.action_out_proj.register_forward_hook(lambda mod, inp, output: velocities.append(output.detach().clone()))
+    pwe = model.paligemma_with_expert
+    joint_forward = pwe.forward
+
+    def forward(*a, **kw):
+        result = joint_forward(*a, **kw)
+        if kw["inputs_embeds"][1] is None:
+            prefills.append([(k.clone(), v.clone()) for k, v, *_ in result[1]])
+        return result
+
+    pwe.forward = forward
+    return velocities, prefills
+
+
+def golden_tensors(cfg: dict, inputs: dict, v_t, loss, sampled, velocities: list, prefills: list) -> dict:
+    """The model-level golden: the inputs (not the pixels), the training forward's x_t (as openpi and LeRobot form
+    it), velocity and loss, sample_actions with its per-step velocities and the prefix keys (after RoPE) / values
+    of every layer from its one prefill."""
+    import torch
+
+    if len(velocities) != NUM_STEPS or len(prefills) != 1 or len(prefills[0]) != cfg["llm"]["depth"]:
+        raise RuntimeError(f"expected {NUM_STEPS} denoising steps and 1 prefill of {cfg['llm']['depth']} layers: "
+                           f"{len(velocities)}, {[len(p) for p in prefills]}")  # fmt: skip
+    t, noise, actions = inputs["time"][:, None, None], inputs["noise"], inputs["actions"]
+    golden = {f"images.{k}": v for k, v in inputs["images"].items()}
+    golden |= {f"image_masks.{k}": v for k, v in inputs["image_masks"].items()}
+    golden |= {k: inputs[k] for k in ("tokens", "token_mask", "actions", "noise", "time")}
+    golden |= {
+        "x_t": t * noise + (1 - t) * actions,
+        "v_t": v_t,
+        "loss": loss,
+        "sample_noise": inputs["sample_noise"],
+        "sample_actions": sampled,
+        "sample_velocities": torch.stack(velocities, dim=1),  # "b step t a"
+    }
+    for i, (k, v) in enumerate(prefills[0]):
+        golden[f"prefix_keys.{i}"], golden[f"prefix_values.{i}"] = k, v
+    return golden
+
+
+def save_golden(golden: dict, out: Path) -> None:
+    import safetensors.torch
+
+    safetensors.torch.save_file(
+        {k: v.detach().contiguous() for k, v in golden.items()}, str(out / "golden.safetensors")
+    )
+
+
 def inner(args: argparse.Namespace) -> None:
     import types
 
@@ -298,7 +342,7 @@ def inner(args: argparse.Namespace) -> None:
 
     torch.set_num_threads(1)
     out = Path(args.out)
-    meta = json.loads((out / "meta.json").read_text())
+    meta = sidevenv.read_meta(out)
     cfg = meta["config"]
     torch.manual_seed(SEED)
     model = build_openpi(cfg)
@@ -308,80 +352,31 @@ def inner(args: argparse.Namespace) -> None:
     if pg.lm_head.weight.data_ptr() != pg.model.language_model.embed_tokens.weight.data_ptr():
         raise RuntimeError("PaliGemma's lm_head is not tied to embed_tokens: the fixture would not be openpi's layout")
 
-    b, size, horizon, adim = BATCH, cfg["vision"]["image_size"], cfg["head"]["horizon"], cfg["action_dim"]
-    length, vocab = cfg["max_token_len"], cfg["llm"]["vocab_size"]
-    images = {k: torch.rand(b, 3, size, size, generator=gen) * 2 - 1 for k in cfg["image_keys"]}
-    image_masks = {k: torch.ones(b, dtype=torch.bool) for k in cfg["image_keys"]}
-    image_masks[cfg["image_keys"][-1]][1] = False  # sample 1 lacks its last camera
-    valid = torch.tensor([length - 2, length // 2])
-    token_mask = torch.arange(length)[None, :] < valid[:, None]
-    tokens = torch.randint(1, vocab, (b, length), generator=gen) * token_mask  # padding id 0, as tokenizers pad
+    x = fixture_inputs(cfg, gen)
     observation = types.SimpleNamespace(
-        images=images,
-        image_masks=image_masks,
-        state=torch.zeros(b, adim),
-        tokenized_prompt=tokens,
-        tokenized_prompt_mask=token_mask,
+        images=x["images"],
+        image_masks=x["image_masks"],
+        state=torch.zeros(BATCH, cfg["action_dim"]),
+        tokenized_prompt=x["tokens"],
+        tokenized_prompt_mask=x["token_mask"],
         token_ar_mask=None,
         token_loss_mask=None,
     )
-    actions = torch.randn(b, horizon, adim, generator=gen)
-    noise = torch.randn(b, horizon, adim, generator=gen)
-    time = torch.tensor([0.3, 0.85])
-    sample_noise = torch.randn(b, horizon, adim, generator=gen)
-
-    velocities: list[torch.Tensor] = []
-    model.action_out_proj.register_forward_hook(lambda mod, inp, output: velocities.append(output.detach().clone()))
-    caches = []
-    pwe = model.paligemma_with_expert
-    joint_forward = pwe.forward
-
-    def forward(*a, **kw):
-        result = joint_forward(*a, **kw)
-        if kw["inputs_embeds"][1] is None:  # the prefix pass of sample_actions: its key/value cache
-            caches.append(result[1])
-        return result
-
-    pwe.forward = forward
+    velocities, prefills = record_passes(model)
     with torch.no_grad():
-        loss = model.forward(observation, actions, noise=noise, time=time)
+        loss = model.forward(observation, x["actions"], noise=x["noise"], time=x["time"])
     (v_t,) = velocities
     velocities.clear()
-    sampled = model.sample_actions("cpu", observation, noise=sample_noise.clone(), num_steps=NUM_STEPS)
-    if len(velocities) != NUM_STEPS or len(caches) != 1:
-        raise RuntimeError(f"expected {NUM_STEPS} denoising steps and 1 prefix pass: {len(velocities)}, {len(caches)}")
-    cache = caches[0]
-    time_expanded = time[:, None, None]
-    golden = {f"images.{k}": v for k, v in images.items()}
-    golden |= {f"image_masks.{k}": v for k, v in image_masks.items()}
-    golden |= {
-        "tokens": tokens,
-        "token_mask": token_mask,
-        "actions": actions,
-        "noise": noise,
-        "time": time,
-        "x_t": time_expanded * noise + (1 - time_expanded) * actions,  # as openpi's forward forms it
-        "v_t": v_t,
-        "loss": loss,
-        "sample_noise": sample_noise,
-        "sample_actions": sampled,
-        "sample_velocities": torch.stack(velocities, dim=1),  # "b step t a"
-    }
-    for i in range(cfg["llm"]["depth"]):
-        golden[f"prefix_keys.{i}"], golden[f"prefix_values.{i}"] = cache[i][0], cache[i][1]
-    golden = {k: v.detach().contiguous() for k, v in golden.items()}
+    sampled = model.sample_actions("cpu", observation, noise=x["sample_noise"].clone(), num_steps=NUM_STEPS)
+    golden = golden_tensors(cfg, x, v_t, loss, sampled, velocities, prefills)
     safetensors.torch.save_model(model, str(out / "model.safetensors"))
-    safetensors.torch.save_file(golden, str(out / "golden.safetensors"))
-    meta |= {"transformers": transformers.__version__, "torch": torch.__version__}
-    (out / "meta.json").write_text(json.dumps(meta, indent=1) + "\n")
+    save_golden(golden, out)
+    sidevenv.write_meta(out, meta | {"transformers": transformers.__version__, "torch": torch.__version__})
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = sidevenv.arguments(__doc__, DEFAULT_VENV, DEFAULT_OUT)
     parser.add_argument("--openpi", default=DEFAULT_OPENPI, help="openpi checkout or bare git dir")
-    parser.add_argument("--venv", default=str(DEFAULT_VENV), help="side venv (created if missing)")
-    parser.add_argument("--out", default=str(DEFAULT_OUT), help="fixture folder")
-    parser.add_argument("--inner", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
     (inner if args.inner else outer)(args)
 

@@ -20,7 +20,6 @@ norm, mask or position would do (~1e-1).
 
 from __future__ import annotations
 
-import json
 import math
 from pathlib import Path
 
@@ -31,8 +30,17 @@ from safetensors.torch import load_file
 import acot.models.expert
 from acot.models import ACoTPolicy
 from acot.models.weights import load_pretrained
-from acot.types import ActionTargets, Observation
-from tests.models.golden import TOL, assert_prefix_matches, config_with_overrides, observation
+from acot.types import Observation
+from tests.models.golden import (
+    TOL,
+    assert_loads_every_tensor,
+    assert_prefix_matches,
+    head_loss,
+    head_velocity,
+    load_fixture,
+    observation,
+    prefix_cache,
+)
 
 FIXTURE = Path(__file__).parents[1] / "fixtures" / "lerobot_pi05_tiny"
 KNOWN_GAP = {"atol": 5e-5, "rtol": 1e-5}  # float32 time features and openpi's time schedule; measured up to 2.9e-5
@@ -40,18 +48,10 @@ EMBED = "model.paligemma_with_expert.paligemma.model.language_model.embed_tokens
 LM_HEAD = "model.paligemma_with_expert.paligemma.lm_head.weight"
 
 
-def load_fixture(weights: Path = FIXTURE / "model.safetensors"):
-    meta = json.loads((FIXTURE / "meta.json").read_text())
-    golden = load_file(str(FIXTURE / "golden.safetensors"))
-    policy = ACoTPolicy(config_with_overrides("pi05", meta["overrides_of_make_config_pi05_tiny"])).eval()
-    report = load_pretrained(policy, weights)
-    return meta, golden, policy, report
-
-
 @pytest.fixture(scope="module")
 def fixture():
     torch.set_num_threads(1)
-    return load_fixture()
+    return load_fixture(FIXTURE, "pi05")
 
 
 def sincos_float64(t: torch.Tensor, dim: int, min_period: float = 4e-3, max_period: float = 4.0) -> torch.Tensor:
@@ -89,10 +89,8 @@ def policy_observation(cfg, golden: dict) -> Observation:
 
 def test_every_tensor_loads_by_lerobot_name(fixture):
     _, golden, policy, report = fixture
-    assert report.layout == "lerobot_pi05"
-    assert not report.missing and not report.mismatched and not report.unexpected and not report.initialized
+    assert_loads_every_tensor(report, policy, "lerobot_pi05")
     own = policy.state_dict()
-    assert set(report.loaded) == set(own)
     # LeRobot 0.6.1's PI05 does not tie PaliGemma's lm_head to embed_tokens (it replaces the inner model after
     # transformers ties them), so its save stores both, here with different values: the embedding must be
     # embed_tokens, which is also what LeRobot's from_pretrained ends up with (the stored key overrides its copy).
@@ -109,41 +107,28 @@ def test_every_tensor_loads_by_lerobot_name(fixture):
 
 def test_prefix_cache_matches_lerobot(fixture):
     _, golden, policy, _ = fixture
-    with torch.no_grad():
-        assert_prefix_matches(policy.backbone(observation(policy.cfg, golden)), golden)
+    assert_prefix_matches(prefix_cache(policy, golden), golden)
 
 
 def test_velocity_matches_lerobot_training_forward(fixture, lerobot_time_features):
     _, golden, policy, _ = fixture
-    with torch.no_grad():
-        cache = policy.backbone(observation(policy.cfg, golden))
-        v_t = policy.head(golden["x_t"], golden["time"], cache)
-    torch.testing.assert_close(v_t, golden["v_t"], **TOL)
+    torch.testing.assert_close(head_velocity(policy, golden), golden["v_t"], **TOL)
 
 
 def test_velocity_with_our_float32_time_features(fixture):
     _, golden, policy, _ = fixture
-    with torch.no_grad():
-        cache = policy.backbone(observation(policy.cfg, golden))
-        v_t = policy.head(golden["x_t"], golden["time"], cache)
-    torch.testing.assert_close(v_t, golden["v_t"], **KNOWN_GAP)
+    torch.testing.assert_close(head_velocity(policy, golden), golden["v_t"], **KNOWN_GAP)
 
 
 def test_loss_matches_lerobot(fixture, lerobot_time_features):
     _, golden, policy, _ = fixture
-    actions = golden["actions"]
-    targets = ActionTargets(actions=actions, actions_valid=torch.ones(actions.shape[:2], dtype=torch.bool))
-    with torch.no_grad():
-        losses = policy.compute_loss(
-            observation(policy.cfg, golden), targets, noise=golden["noise"], time=golden["time"]
-        )
-    torch.testing.assert_close(losses["loss_head"], golden["loss"].mean(), **TOL)
+    torch.testing.assert_close(head_loss(policy, golden), golden["loss"].mean(), **TOL)
 
 
 def test_denoising_matches_lerobot_on_its_time_schedule(fixture, lerobot_time_features):
     meta, golden, policy, _ = fixture
+    cache = prefix_cache(policy, golden)
     with torch.no_grad():
-        cache = policy.backbone(observation(policy.cfg, golden))
         actions, velocities = lerobot_euler(lambda x, t: policy.head(x, t, cache), golden["sample_noise"],
                                             meta["num_steps"])  # fmt: skip
     torch.testing.assert_close(velocities, golden["sample_velocities"], **TOL)
@@ -162,9 +147,9 @@ def test_sample_actions_matches_lerobot(fixture):
 def test_policy_entry_points_match_lerobot(fixture, lerobot_time_features):
     """PI05Policy.forward (per-sample loss, its velocity) and predict_action_chunk on LeRobot's batch keys."""
     meta, golden, policy, _ = fixture
+    cache = prefix_cache(policy, golden, policy_observation(policy.cfg, golden))
+    v_t = head_velocity(policy, golden, cache)
     with torch.no_grad():
-        cache = policy.backbone(policy_observation(policy.cfg, golden))
-        v_t = policy.head(golden["x_t"], golden["time"], cache)
         actions, _ = lerobot_euler(lambda x, t: policy.head(x, t, cache), golden["sample_noise"], meta["num_steps"])
     torch.testing.assert_close(v_t, golden["policy_v_t"], **TOL)
     loss = (v_t - (golden["noise"] - golden["actions"])).square().mean(dim=(1, 2))

@@ -24,7 +24,15 @@ from safetensors.torch import load_file, save_file
 from acot.models import ACoTPolicy
 from acot.models.weights import WeightsError, detect_layout, load_pretrained
 from acot.types import ActionTargets
-from tests.models.golden import TOL, assert_prefix_matches, config_with_overrides, observation
+from tests.models.golden import (
+    TOL,
+    assert_loads_every_tensor,
+    assert_prefix_matches,
+    config_with_overrides,
+    load_fixture,
+    observation,
+    prefix_cache,
+)
 
 FIXTURE = Path(__file__).parents[1] / "fixtures" / "official_acot_tiny"
 PARAMS = FIXTURE / "params.safetensors"
@@ -43,17 +51,11 @@ def fixture_config(meta: dict, preset: str = "acot"):
 @pytest.fixture(scope="module")
 def fixture():
     torch.set_num_threads(1)
-    meta = json.loads((FIXTURE / "meta.json").read_text())
-    cfg = fixture_config(meta)
-    assert json.loads(json.dumps(cfg.to_dict())) == meta["config"], (
+    meta, golden, policy, report = load_fixture(FIXTURE, "acot", PARAMS)
+    assert json.loads(json.dumps(policy.cfg.to_dict())) == meta["config"], (
         "the tiny preset drifted from the config the fixture was made for"
     )
-    policy = ACoTPolicy(cfg).eval()
-    report = load_pretrained(policy, PARAMS)
-    golden = load_file(str(FIXTURE / "golden.safetensors"))
-    with torch.no_grad():
-        cache = policy.backbone(observation(cfg, golden))
-    return meta, golden, policy, report, cache
+    return meta, golden, policy, report, prefix_cache(policy, golden)
 
 
 def guidance(policy: ACoTPolicy, golden: dict, cache):
@@ -64,9 +66,7 @@ def guidance(policy: ACoTPolicy, golden: dict, cache):
 # ------------------------------------------------------------------------------------------------ loading
 def test_every_tensor_loads_by_official_name(fixture):
     _, _, policy, report, _ = fixture
-    assert report.layout == "official_acot"
-    assert not report.missing and not report.mismatched and not report.unexpected and not report.initialized
-    assert sorted(report.loaded) == sorted(policy.state_dict())
+    assert_loads_every_tensor(report, policy, "official_acot")
 
 
 def test_stacked_and_reshaped_tensors_land_where_they_belong(fixture):

@@ -9,74 +9,53 @@ every layer, and sample_actions with fixed noise. The weights are loaded through
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import pytest
 import torch
 from safetensors.torch import load_file
 
-from acot.models import ACoTPolicy
-from acot.models.weights import load_pretrained
-from acot.types import ActionTargets
-from tests.models.golden import TOL, assert_prefix_matches, config_with_overrides, observation
+from tests.models.golden import (
+    TOL,
+    assert_loads_every_tensor,
+    assert_prefix_matches,
+    head_loss,
+    head_velocity,
+    load_fixture,
+    observation,
+    prefix_cache,
+)
 
 FIXTURE = Path(__file__).parents[1] / "fixtures" / "openpi_pi05_tiny"
 
 
-def fixture_config(meta: dict):
-    """make_config("pi05", "tiny") with the fixture's overrides (the fields openpi's side was built from)."""
-    return config_with_overrides("pi05", meta["overrides_of_make_config_pi05_tiny"])
-
-
-def load_fixture(weights: Path = FIXTURE / "model.safetensors"):
-    meta = json.loads((FIXTURE / "meta.json").read_text())
-    golden = load_file(str(FIXTURE / "golden.safetensors"))
-    policy = ACoTPolicy(fixture_config(meta)).eval()
-    report = load_pretrained(policy, weights)
-    return meta, golden, policy, report
-
-
 @pytest.fixture(scope="module")
 def fixture():
-    return load_fixture()
+    return load_fixture(FIXTURE, "pi05")
 
 
 def test_every_tensor_loads_by_openpi_name(fixture):
-    meta, _, policy, report = fixture
-    assert report.layout == "openpi_pytorch"
-    assert not report.missing and not report.mismatched and not report.unexpected and not report.initialized
-    own = policy.state_dict()
-    assert set(report.loaded) == set(own)
+    _, _, policy, report = fixture
+    assert_loads_every_tensor(report, policy, "openpi_pytorch")
     # The tied embedding is stored once, as lm_head, and aliased: it must still land in embed_tokens.
     lm_head = load_file(str(FIXTURE / "model.safetensors"))["paligemma_with_expert.paligemma.lm_head.weight"]
-    torch.testing.assert_close(own["backbone.paligemma.language_model.embed_tokens.weight"], lm_head, rtol=0, atol=0)
+    embed = policy.state_dict()["backbone.paligemma.language_model.embed_tokens.weight"]
+    torch.testing.assert_close(embed, lm_head, rtol=0, atol=0)
 
 
 def test_prefix_cache_matches_openpi(fixture):
     _, golden, policy, _ = fixture
-    with torch.no_grad():
-        cache = policy.backbone(observation(policy.cfg, golden))
-    assert_prefix_matches(cache, golden)
+    assert_prefix_matches(prefix_cache(policy, golden), golden)
 
 
 def test_velocity_matches_openpi_training_forward(fixture):
     _, golden, policy, _ = fixture
-    with torch.no_grad():
-        cache = policy.backbone(observation(policy.cfg, golden))
-        v_t = policy.head(golden["x_t"], golden["time"], cache)
-    torch.testing.assert_close(v_t, golden["v_t"], **TOL)
+    torch.testing.assert_close(head_velocity(policy, golden), golden["v_t"], **TOL)
 
 
 def test_loss_matches_openpi(fixture):
     _, golden, policy, _ = fixture
-    actions = golden["actions"]
-    targets = ActionTargets(actions=actions, actions_valid=torch.ones(actions.shape[:2], dtype=torch.bool))
-    with torch.no_grad():
-        losses = policy.compute_loss(
-            observation(policy.cfg, golden), targets, noise=golden["noise"], time=golden["time"]
-        )
-    torch.testing.assert_close(losses["loss_head"], golden["loss"].mean(), **TOL)
+    torch.testing.assert_close(head_loss(policy, golden), golden["loss"].mean(), **TOL)
 
 
 def openpi_euler(velocity, x: torch.Tensor, num_steps: int) -> torch.Tensor:
@@ -92,8 +71,8 @@ def openpi_euler(velocity, x: torch.Tensor, num_steps: int) -> torch.Tensor:
 
 def test_denoising_matches_openpi_on_its_time_schedule(fixture):
     meta, golden, policy, _ = fixture
+    cache = prefix_cache(policy, golden)
     with torch.no_grad():
-        cache = policy.backbone(observation(policy.cfg, golden))
         actions = openpi_euler(lambda x, t: policy.head(x, t, cache), golden["sample_noise"], meta["num_steps"])
     torch.testing.assert_close(actions, golden["sample_actions"], **TOL)
 
