@@ -65,7 +65,7 @@ def ensure_dataset(root: Path, tasks: tuple[str, ...], episodes: int, workers: i
     stats = default_stats_path(root)
     # Statistics written before the reference had its own are replaced (the dataset itself is unchanged).
     if not stats.is_file() or REFERENCE_STATS_KEY not in Normalizer.load(stats).stats:
-        compute_stats(DataConfig(root=str(root)), make_config("acot", "tiny")).save(default_stats_path(root))
+        compute_stats(DataConfig(root=str(root)), make_config("acot", "tiny")).save(stats)
     return root
 
 

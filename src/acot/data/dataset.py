@@ -149,7 +149,7 @@ class ACoTDataset(torch.utils.data.Dataset):
                                          cfg.prompt_style, cfg.augment_style)  # fmt: skip
             # Statistics from before the reference had its own (training refuses them for EAR models, see
             # check_stats_meta) normalized it with the action statistics; evaluating such a checkpoint keeps that.
-            self._reference_key = REFERENCE_STATS_KEY if REFERENCE_STATS_KEY in normalizer.stats else cfg.action_key
+            self._reference_key = normalizer.reference_key(cfg.action_key)
         self._episode_end = np.zeros(len(self.ds), dtype=np.int64)
         self._task = np.zeros(len(self.ds), dtype=np.int64)
         for i, ep in enumerate(self.ds.episodes):

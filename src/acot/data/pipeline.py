@@ -16,7 +16,6 @@ import torch
 
 from acot.config import ModelConfig
 from acot.data.transforms import (
-    REFERENCE_STATS_KEY,
     AugmentStyle,
     ByteTokenizer,
     HFTokenizer,
@@ -145,5 +144,5 @@ class OutputTransform:
         return out.astype(np.float32)
 
     def reference(self, coarse_actions: np.ndarray, state: np.ndarray | None) -> np.ndarray:
-        key = REFERENCE_STATS_KEY if REFERENCE_STATS_KEY in self.normalizer.stats else self.action_key
+        key = self.normalizer.reference_key(self.action_key)
         return self(coarse_actions, state, key)

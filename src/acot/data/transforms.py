@@ -90,6 +90,11 @@ class Normalizer:
             raise ValueError(f"normalization mode {mode!r}: choose 'mean_std' or 'quantile'")
         self.stats, self.mode, self.meta = stats, mode, dict(meta or {})
 
+    def reference_key(self, action_key: str) -> str:
+        """The statistics the EAR reference is normalized with: its own, or, in files written before those
+        existed, the action statistics the checkpoints of that time were trained with."""
+        return REFERENCE_STATS_KEY if REFERENCE_STATS_KEY in self.stats else action_key
+
     def _get(self, key: str) -> FeatureStats:
         if key not in self.stats:
             raise KeyError(f"no normalization statistics for {key!r} (have {sorted(self.stats)}); run `acot stats`")
