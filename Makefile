@@ -4,12 +4,13 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: quickstart demo test test-slow test-libero lint bench install
+.PHONY: quickstart demo test test-slow test-compile test-libero test-compat lint bench install
 
-$(STAMP): pyproject.toml
+# constraints.txt pins this machine's versions (the local CPU torch wheel among them) inside pyproject's ranges.
+$(STAMP): pyproject.toml constraints.txt
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
-	$(BIN)/pip install -q -e '.[dev]'
+	$(BIN)/pip install -q -e '.[dev]' -c constraints.txt
 	touch $(STAMP)
 
 install: $(STAMP)
@@ -27,9 +28,17 @@ test: $(STAMP)
 test-slow: $(STAMP)
 	$(BIN)/python -m pytest -q -m slow
 
+test-compile: $(STAMP)
+	$(BIN)/python -m pytest -q -m compile
+
 test-libero: $(STAMP)
-	$(BIN)/pip install -q -e '.[dev,libero]'
+	$(BIN)/pip install -q -e '.[dev,libero]' -c constraints.txt
 	$(BIN)/python -m pytest -q -m libero
+
+# The default suite beside lerobot 0.6.1 (Python 3.12, torch 2.11, transformers 5.5; side venv made on first use
+# under ~/.cache/acot/compat-venv), then the LeRobot plugin tests (marker compat): lerobot-train --policy.type=acot.
+test-compat: $(STAMP)
+	$(BIN)/python scripts/compat_venv.py
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/latency.py

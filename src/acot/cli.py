@@ -41,14 +41,41 @@ def bench_latency(
     dtype: Literal["float32", "bfloat16"] = "float32",
     runs: int = 20,
     warmup: int = 3,
+    presets: tuple[str, ...] = (),
+    compile: bool = False,
+    compile_backend: str = "inductor",
+    threads: int = 0,
 ) -> None:
-    """Median sample_actions latency of baseline / +EAR / +IAR / +EAR+IAR and the ratio to the baseline."""
+    """Median sample_actions latency of baseline / +EAR / +IAR / +EAR+IAR and the ratio to the baseline.
+
+    --compile also times each preset compiled (torch.compile by region, static shapes; on CUDA one CUDA graph
+    for the whole call), right after its eager run, with the speedup and the largest difference in actions.
+    --threads N sets torch's CPU threads (0: leave as is)."""
     import torch
 
-    from acot.eval.latency import latency_table, measure_latency
+    from acot.eval.latency import MODULE_ABLATION, latency_table, measure_latency
 
-    rows = measure_latency(size=size, device=device, dtype=getattr(torch, dtype), runs=runs, warmup=warmup)
+    if threads:
+        torch.set_num_threads(threads)
+    rows = measure_latency(presets or MODULE_ABLATION, size=size, device=device, dtype=getattr(torch, dtype),
+                           runs=runs, warmup=warmup, compile=compile, compile_backend=compile_backend)  # fmt: skip
     print(latency_table(rows))
+
+
+def bench_memory(
+    size: Literal["paper", "tiny"] = "paper",
+    presets: tuple[str, ...] = ("pi05", "acot_ear", "acot_iar", "acot"),
+    settings: tuple[str, ...] = (),
+) -> None:
+    """Memory per GPU of each preset in each setting (bf16 inference; fine-tuning with the LLM frozen at batch 32
+    on one GPU; full fine-tuning at batch 128 on 8 GPUs with FSDP2), with and without gradient checkpointing,
+    estimated on the meta device (nothing is allocated), against each setting's goal."""
+    from acot.training.memory import SETTINGS, estimate_memory, memory_table
+
+    unknown = [s for s in settings if s not in SETTINGS]
+    if unknown:
+        raise SystemExit(f"unknown memory setting(s) {unknown}; choose from {list(SETTINGS)}")
+    print(memory_table([estimate_memory(p, s, size) for p in presets for s in settings or SETTINGS]))
 
 
 def stats(
@@ -181,14 +208,17 @@ def robustness(
 
 def action_errors(checkpoints: tyro.conf.Positional[tuple[str, ...]], root: str, frames: int = 256) -> None:
     """Action error (normalized MSE) of each CHECKPOINT on ROOT's frames: the head with the EAR's reference,
-    the head with the true reference (teacher forcing), and the EAR's reference itself."""
+    the head with the true reference (teacher forcing), and the EAR's reference itself; the last column is the
+    EAR reference's RMS error per action dim, the noise_std that makes acot_ref_noise match this EAR."""
     from acot.eval.offline import action_errors as run
 
-    print("| checkpoint | head | head, true reference | EAR reference | frames |\n|---|---|---|---|---|")
+    print("| checkpoint | head | head, true reference | EAR reference | frames | EAR reference RMS per dim |\n"
+          "|---|---|---|---|---|---|")  # fmt: skip
     for ckpt in checkpoints:
-        r = run(ckpt, root, frames)
+        r = run(ckpt, root, frames, per_dim=True)
         cells = [f"{r[k]:.4f}" if k in r else "-" for k in ("head", "head_true_ref", "reference")]
-        print(f"| {ckpt} | " + " | ".join(cells) + f" | {int(r['frames'])} |", flush=True)
+        rms = " ".join(f"{x:.4f}" for x in r["reference_rms"]) if "reference_rms" in r else "-"
+        print(f"| {ckpt} | " + " | ".join(cells) + f" | {int(r['frames'])} | {rms} |", flush=True)
 
 
 def serve(
@@ -200,15 +230,23 @@ def serve(
     device: str = "cpu",
     weights: Literal["ema", "model"] = "ema",
     max_frame_mb: float = 16.0,
+    max_batch: int = 16,
+    batch_wait_ms: float = 5.0,
+    max_prompt_chars: int = 2000,
+    log_every: int = 100,
 ) -> None:
     """Serve CHECKPOINT over openpi's websocket + msgpack protocol (EMA weights, training's transforms).
     --repack IN_KEY FRAME_KEY ... renames client keys, e.g. openpi's LIBERO client against a policy trained on
     LeRobot-format LIBERO data: --repack observation/image observation.images.image
-    observation/wrist_image observation.images.wrist_image observation/state observation.state"""
+    observation/wrist_image observation.images.wrist_image observation/state observation.state.
+    Requests that arrive while the model is busy run as one batch of up to --max-batch (1 = no batching),
+    waiting at most --batch-wait-ms for other connected clients; a log line every --log-every requests."""
     from acot.policy import CheckpointPolicy
     from acot.serving.server import ServeConfig, run_server
 
-    cfg = ServeConfig(host=host, port=port, api_key=api_key, repack=repack or {}, max_frame_mb=max_frame_mb)
+    cfg = ServeConfig(host=host, port=port, api_key=api_key, repack=repack or {}, max_frame_mb=max_frame_mb,
+                      max_batch=max_batch, batch_wait_ms=batch_wait_ms, max_prompt_chars=max_prompt_chars,
+                      log_every=log_every)  # fmt: skip
     run_server(CheckpointPolicy(checkpoint, weights=weights, device=device), cfg)
 
 
@@ -270,6 +308,30 @@ def ablate(args: list[str]) -> None:
     run_ablate(tyro.cli(AblateConfig, args=args, prog="acot ablate"))
 
 
+def pretrain(args: list[str]) -> None:
+    """acot pretrain [--overrides]: the tiny pi0.5 base. Scripted demonstrations of the 40 MT50 tasks outside the
+    evaluation set (MT10 and the quickstart's tasks held out), then tiny pi05 trained on them -> OUT/train/step_N,
+    an ordinary checkpoint for --init-from (ACoT: EAR and head from its action expert, IAR/AGP fresh).
+    Resumable; OUT/budget.json records the measured collection and training wall-clock."""
+    from acot.research import PretrainConfig
+    from acot.research import pretrain as run_pretrain
+
+    run_pretrain(tyro.cli(PretrainConfig, args=args, prog="acot pretrain"))
+
+
+def grid(args: list[str]) -> None:
+    """acot grid {finetune,reference,robustness} [--overrides]: fine-tuning comparisons on the quickstart data,
+    models x {scratch, base} x {official recipe, all trainable} x seeds, evaluated on the same episode
+    configurations (50 per task); success with bootstrap intervals and paired differences against the baseline;
+    `reference` compares the head reference options with held-out action errors; `robustness` adds the
+    seven-dimension table for the best baseline and the best ACoT. Resumable cell by cell; --plan lists them."""
+    from acot.research import GRIDS
+    from acot.research import grid as run_grid
+
+    configs = {name: (f"grid {name!r}", cfg) for name, cfg in GRIDS.items()}
+    run_grid(tyro.extras.overridable_config_cli(configs, args=args, prog="acot grid"))
+
+
 COMMANDS: dict[str, Callable[..., None]] = {
     "params": params,
     "presets": presets,
@@ -284,8 +346,9 @@ COMMANDS: dict[str, Callable[..., None]] = {
     "import": import_,
     "load-report": load_report,
 }
-RAW: dict[str, Callable[[list[str]], None]] = {"train": train, "quickstart": quickstart, "ablate": ablate}
-BENCH: dict[str, Callable[..., None]] = {"latency": bench_latency}
+RAW: dict[str, Callable[[list[str]], None]] = {"train": train, "quickstart": quickstart, "ablate": ablate,
+                                               "pretrain": pretrain, "grid": grid}  # fmt: skip
+BENCH: dict[str, Callable[..., None]] = {"latency": bench_latency, "memory": bench_memory}
 
 
 def _usage() -> str:

@@ -17,6 +17,7 @@ IARVariant = Literal["query", "attention_pooling", "downsample"]
 AGPVariant = Literal["official", "residual"]
 TimeConditioning = Literal["adarms", "concat"]
 SizeName = Literal["paper", "tiny"]
+HeadReferenceMode = Literal["teacher", "ear_sample", "noisy_truth", "ear_one_step"]
 
 
 def _positive(obj: object, *names: str) -> None:
@@ -141,6 +142,41 @@ class TrajectoryConfig:
 
 
 @dataclass(frozen=True)
+class HeadReferenceConfig:
+    """What guides the action head in training (the reference embedded into Z_ex); inference always uses the EAR's.
+
+    teacher       the ground-truth reference (the official recipe; the head never sees an imperfect one)
+    ear_sample    the EAR's own reference, sampled without gradient in `sample_steps` Euler steps from the pass's
+                  reference noise (what a rollout feeds the head, at a few steps' cost)
+    noisy_truth   the ground truth plus Gaussian noise of `noise_std` per action dim (normalized space), meant to
+                  match the EAR's measured error: `acot action-errors` prints the EAR reference's RMS per dim
+    ear_one_step  the EAR's one-step estimate x_t - t v of the training pass (free; detached, so the head loss
+                  never reshapes the EAR's velocity field, only its action_in_proj as under teacher forcing)
+
+    The first round(fraction * batch) samples of each batch get the option's reference, the rest the ground truth.
+    """
+
+    mode: HeadReferenceMode = "teacher"
+    fraction: float = 1.0
+    sample_steps: int = 2  # ear_sample: Euler steps of the no-grad EAR sample (inference uses reference.num_steps)
+    # noisy_truth: std per leading action dim; dims past its length get none (padding dims of a smaller robot)
+    noise_std: tuple[float, ...] = ()
+
+    def __post_init__(self) -> None:
+        modes = ("teacher", "ear_sample", "noisy_truth", "ear_one_step")
+        if self.mode not in modes:
+            raise ValueError(f"HeadReferenceConfig.mode={self.mode!r}: choose one of {', '.join(modes)}")
+        if not 0.0 <= self.fraction <= 1.0:
+            raise ValueError(f"HeadReferenceConfig.fraction={self.fraction} must be in [0, 1]")
+        _positive(self, "sample_steps")
+        if any(not s >= 0 for s in self.noise_std):
+            raise ValueError(f"HeadReferenceConfig.noise_std={self.noise_std} must be >= 0")
+        if self.mode == "noisy_truth" and not any(s > 0 for s in self.noise_std):
+            raise ValueError("HeadReferenceConfig: mode 'noisy_truth' needs a positive noise_std (per action dim; "
+                             "`acot action-errors` prints the EAR reference's RMS per dim)")  # fmt: skip
+
+
+@dataclass(frozen=True)
 class ModelConfig:
     vision: VisionConfig = field(default_factory=VisionConfig)
     llm: GemmaConfig = GEMMA_2B
@@ -169,6 +205,8 @@ class ModelConfig:
     loss_weight_head: float = 1.0  # lambda_2
     freeze_llm: bool = False  # the Gemma LLM of the VLM (not SigLIP or its projector, not the experts)
     freeze_llm_embedder: bool = True  # with freeze_llm: the token embedding too (official default)
+    # What guides the head in training (default: teacher forcing, as the official code; see HeadReferenceConfig).
+    head_reference: HeadReferenceConfig = HeadReferenceConfig()
 
     def __post_init__(self) -> None:
         _positive(self, "action_dim", "state_dim", "max_token_len", "agp_num_heads")
@@ -200,6 +238,13 @@ class ModelConfig:
             )
         if self.loss_weight_head <= 0 or self.loss_weight_ref < 0:
             raise ValueError("loss_weight_head must be > 0 and loss_weight_ref >= 0")
+        ref = self.head_reference
+        if ref.mode != "teacher" and not self.use_ear:
+            raise ValueError(f"head_reference.mode={ref.mode!r} needs the EAR (ear_expert): without it there is no "
+                             "reference to guide the head")  # fmt: skip
+        if len(ref.noise_std) > self.action_dim:
+            raise ValueError(f"head_reference.noise_std has {len(ref.noise_std)} entries, the model {self.action_dim} "
+                             "action dims")  # fmt: skip
 
     @property
     def use_ear(self) -> bool:
@@ -224,7 +269,13 @@ class ModelConfig:
         return len(self.image_keys) * self.vision.tokens_per_image + self.max_token_len
 
     def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
+        """As a JSON-able dict. `head_reference` (training only) is written only when it is not teacher forcing,
+        so a teacher-forced model's config is the dict it was before the option existed (the golden fixtures'
+        configs and earlier checkpoints compare equal); from_dict fills it back with the default."""
+        data = dataclasses.asdict(self)
+        if self.head_reference == HeadReferenceConfig():
+            del data["head_reference"]
+        return data
 
     @classmethod
     def from_dict(cls, data: dict) -> ModelConfig:
@@ -247,6 +298,7 @@ def _from_dict(cls: type, data: object, where: str):
         "head": TrajectoryConfig,
         "reference": TrajectoryConfig,
         "iar": IARConfig,
+        "head_reference": HeadReferenceConfig,
     }
     kwargs = {}
     for key, value in data.items():
@@ -333,6 +385,17 @@ def _acot_ear_5steps(s: SizeName) -> ModelConfig:
     )
 
 
+# Beyond the paper: head references other than teacher forcing (issue 16). The noise scale is the RMS error per
+# action dim of the quickstart's from-scratch acot EAR on held-out Meta-World frames (z-score units; `acot
+# action-errors runs/quickstart/acot_seed0/train/step_002000 --root HELDOUT`, HELDOUT = `acot collect --split eval
+# --episodes 10`, 256 frames); re-measure for another EAR, embodiment or normalization.
+METAWORLD_EAR_RMS = (1.10, 0.56, 0.56, 0.07)
+
+
+def _head_reference(s: SizeName, **kw) -> ModelConfig:
+    return _replace(_base(s), head_reference=HeadReferenceConfig(**kw))
+
+
 PRESETS: dict[str, tuple[str, Callable[[SizeName], ModelConfig]]] = {
     "pi05": ("pi0.5 baseline: VLM + 300M action expert, adaRMS time conditioning", _pi05),
     "pi0": ("pi0: continuous state token, action+time MLP, 48-token prompt", _pi0),
@@ -358,6 +421,18 @@ PRESETS: dict[str, tuple[str, Callable[[SizeName], ModelConfig]]] = {
     "acot_iar_residual": (
         "IAR-only with this project's residual AGP, masked IAR",
         lambda s: _residual(_acot_iar(s), s),
+    ),
+    "acot_ref_sample": (
+        "acot; half of each batch guides the head with the EAR's own 2-step no-grad sample, not the truth",
+        lambda s: _head_reference(s, mode="ear_sample", fraction=0.5, sample_steps=2),
+    ),
+    "acot_ref_noise": (
+        "acot; the head's reference is the truth plus noise of the EAR's measured error per dim (Meta-World)",
+        lambda s: _head_reference(s, mode="noisy_truth", noise_std=METAWORLD_EAR_RMS),
+    ),
+    "acot_ref_onestep": (
+        "acot; the head's reference is the EAR's detached one-step estimate x_t - t v of the training pass",
+        lambda s: _head_reference(s, mode="ear_one_step"),
     ),
 }
 

@@ -20,6 +20,7 @@ from acot.eval.report import success_table
 from acot.eval.rollout import EvalConfig, evaluate_cached
 from acot.eval.stats import mean_interval
 from acot.sim import metaworld as mw
+from acot.training.train import TRAIN_PRESETS, TrainConfig
 
 
 @dataclass(frozen=True)
@@ -47,10 +48,37 @@ class Cell:
     ref_horizon: int = 0
     ref_shift: int = 0
     pad_steps: str = "repeat"  # "mask": steps past the episode end are masked out (this project's earlier choice)
+    init_from: str = ""  # a pretrained start (`acot pretrain`'s base checkpoint); "" = from scratch
+    freeze_llm: bool | None = None  # None = the official recipe of the model (TrainConfig.freeze_llm)
+    ref_noise_std: tuple[float, ...] = ()  # acot_ref_noise only: its noise scale instead of the preset's
 
     @property
     def folder(self) -> str:
         return f"{self.name}_seed{self.seed}"
+
+
+@dataclass(frozen=True)
+class NoiseScaleTrainConfig(TrainConfig):
+    """A TrainConfig whose noisy_truth head reference (acot_ref_noise) has another noise scale than the preset's:
+    the EAR error measured for the model at hand (`acot action-errors`, last column)."""
+
+    ref_noise_std: tuple[float, ...] = ()
+
+    def model_config(self):
+        cfg = super().model_config()
+        if cfg.head_reference.mode != "noisy_truth" or not self.ref_noise_std:
+            return cfg
+        ref = dataclasses.replace(cfg.head_reference, noise_std=tuple(self.ref_noise_std))
+        return dataclasses.replace(cfg, head_reference=ref)
+
+
+def tiny_preset(ref_noise_std: tuple[float, ...] = ()) -> TrainConfig:
+    """The `tiny` train preset; with a noise scale, as a NoiseScaleTrainConfig."""
+    tiny = TRAIN_PRESETS["tiny"]
+    if not ref_noise_std:
+        return tiny
+    fields = {f.name: getattr(tiny, f.name) for f in dataclasses.fields(tiny)}
+    return NoiseScaleTrainConfig(**fields, ref_noise_std=tuple(ref_noise_std))
 
 
 def ensure_dataset(root: Path, tasks: tuple[str, ...], episodes: int, workers: int, progress: bool) -> Path:
@@ -73,14 +101,14 @@ def train_cell(cell: Cell, data: Path, out: Path, budget: Budget, progress: bool
     """Train (or resume, or skip when finished) -> the final checkpoint."""
     from acot.data.dataset import DataConfig
     from acot.training.checkpoint import latest_checkpoint
-    from acot.training.train import TRAIN_PRESETS, train
+    from acot.training.train import train
 
     run = out / "train"
     last = latest_checkpoint(run)
     if last is not None and last.name == f"step_{budget.steps:06d}":
         return last
     cfg = dataclasses.replace(
-        TRAIN_PRESETS["tiny"],
+        tiny_preset(cell.ref_noise_std),
         model=cell.model,
         ref_horizon=cell.ref_horizon,
         ref_shift=cell.ref_shift,
@@ -95,6 +123,8 @@ def train_cell(cell: Cell, data: Path, out: Path, budget: Budget, progress: bool
         log_every=max(1, min(20, budget.steps // 10)),
         seed=cell.seed,
         resume=last is not None,
+        init_from=cell.init_from,
+        freeze_llm=cell.freeze_llm,
     )
     return Path(train(cfg, progress=progress)["checkpoint"])
 

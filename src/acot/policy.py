@@ -11,9 +11,10 @@ same `infer`, so a rollout runs unchanged against a remote policy server.
 from __future__ import annotations
 
 import json
+import threading
 import time
 from pathlib import Path
-from typing import Protocol
+from typing import NamedTuple, Protocol
 
 import numpy as np
 import torch
@@ -30,6 +31,15 @@ class Policy(Protocol):
     metadata: dict
 
     def infer(self, frame: dict) -> dict: ...
+
+
+class Prepared(NamedTuple):
+    """One request ready for a batch: the InputTransform sample, its noise "t a" / "t_ref a", the raw state."""
+
+    sample: dict
+    noise: torch.Tensor
+    ref_noise: torch.Tensor
+    state: np.ndarray | None
 
 
 def load_checkpoint_parts(path: str | Path) -> tuple[ModelConfig, dict, Normalizer, dict]:
@@ -77,6 +87,7 @@ class CheckpointPolicy:
         self.outputs = OutputTransform(self.normalizer, s["action_key"], tuple(s["delta_mask"]))
         self.num_steps, self.ref_num_steps = num_steps, ref_num_steps
         self.generator = torch.Generator().manual_seed(seed)
+        self._noise_lock = threading.Lock()
         self.metadata = {
             "policy": "acot-vla",
             "checkpoint": str(self.path),
@@ -89,28 +100,47 @@ class CheckpointPolicy:
             "reference_shift": self.cfg.reference.shift,
         }
 
-    @torch.no_grad()
-    def infer_batch(self, frames: list[dict]) -> list[dict]:
-        start = time.perf_counter()
-        obs = collate_observations([self.inputs(f) for f in frames]).to(self.device)
-        b, m = len(frames), self.cfg
-        noise = torch.randn(b, m.head.horizon, m.action_dim, generator=self.generator)
-        ref_noise = torch.randn(b, m.reference.horizon, m.action_dim, generator=self.generator)
-        out = self.model.sample_actions(obs, noise=noise.to(self.device), ref_noise=ref_noise.to(self.device),
-                                        num_steps=self.num_steps, ref_num_steps=self.ref_num_steps)  # fmt: skip
-        ms = (time.perf_counter() - start) * 1000 / b
-        replies = []
-        for i, frame in enumerate(frames):
-            state = frame.get(self.spec["state_key"])
-            reply = {"actions": self.outputs(out["actions"][i].float().cpu().numpy(), state)}
-            if out.get("coarse_actions") is not None:
-                reply["coarse_actions"] = self.outputs.reference(out["coarse_actions"][i].float().cpu().numpy(), state)
-            reply["policy_timing"] = {"infer_ms": ms}
-            replies.append(reply)
-        return replies
+    def prepare(self, frame: dict, seed: int | None = None) -> Prepared:
+        """One request's share of a batch: its model sample and its sampling noise. seed: this request's own noise
+        stream (so its actions never depend on which other requests share its batch); None: the policy's stream."""
+        sample = self.inputs(frame)
+        m = self.cfg
+        with self._noise_lock:  # a torch.Generator is not safe to draw from in two threads at once
+            g = self.generator if seed is None else torch.Generator().manual_seed(seed)
+            noise = torch.randn(m.head.horizon, m.action_dim, generator=g)
+            ref_noise = torch.randn(m.reference.horizon, m.action_dim, generator=g)
+        return Prepared(sample, noise, ref_noise, frame.get(self.spec["state_key"]))
 
-    def infer(self, frame: dict) -> dict:
-        return self.infer_batch([frame])[0]
+    @torch.no_grad()
+    def sample(self, batch: list[Prepared]) -> list[dict]:
+        """Prepared requests -> their normalized chunks {"actions": "t a", "coarse_actions": "t_ref a" or None}, in
+        one `sample_actions` call. Each request brings its own noise, so its chunk is the one it gets alone."""
+        obs = collate_observations([p.sample for p in batch]).to(self.device)
+        noise = torch.stack([p.noise for p in batch]).to(self.device)
+        ref_noise = torch.stack([p.ref_noise for p in batch]).to(self.device)
+        out = self.model.sample_actions(obs, noise=noise, ref_noise=ref_noise, num_steps=self.num_steps,
+                                        ref_num_steps=self.ref_num_steps)  # fmt: skip
+        actions, coarse = out["actions"].float().cpu().numpy(), out.get("coarse_actions")
+        coarse = None if coarse is None else coarse.float().cpu().numpy()
+        return [{"actions": a, "coarse_actions": None if coarse is None else coarse[i]} for i, a in enumerate(actions)]
+
+    def finish(self, prepared: Prepared, chunk: dict) -> dict:
+        """A normalized chunk -> the reply in the dataset's action space (deltas undone against the raw state)."""
+        reply = {"actions": self.outputs(chunk["actions"], prepared.state)}
+        if chunk["coarse_actions"] is not None:
+            reply["coarse_actions"] = self.outputs.reference(chunk["coarse_actions"], prepared.state)
+        return reply
+
+    def infer_batch(self, frames: list[dict], seeds: list[int | None] | None = None) -> list[dict]:
+        """Noise is drawn per frame in order, so frame i gets what it would get from `infer` called in turn."""
+        start = time.perf_counter()
+        prepared = [self.prepare(f, s) for f, s in zip(frames, seeds or [None] * len(frames), strict=True)]
+        chunks = self.sample(prepared)
+        ms = (time.perf_counter() - start) * 1000 / len(frames)
+        return [{**self.finish(p, c), "policy_timing": {"infer_ms": ms}} for p, c in zip(prepared, chunks, strict=True)]
+
+    def infer(self, frame: dict, seed: int | None = None) -> dict:
+        return self.infer_batch([frame], [seed])[0]
 
     def reset(self, seed: int) -> None:
         """Reseed the sampling noise (the evaluation does this per episode, so results do not depend on which

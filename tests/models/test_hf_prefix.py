@@ -18,6 +18,7 @@ from acot.config import make_config
 from acot.data.synthetic import random_observation
 from acot.models import ACoTPolicy
 from acot.models.backbone import paligemma_hf_config
+from acot.models.weights import paligemma_name
 
 
 @pytest.fixture(scope="module", params=["pi05", "acot"])
@@ -32,7 +33,7 @@ def pair(request):
             if "norm" in name:
                 p.normal_(0.0, 0.3)
     policy = ACoTPolicy(cfg).eval()
-    state = {"backbone.paligemma." + k.removeprefix("model."): v for k, v in hf.state_dict().items()}
+    state = {"backbone.paligemma." + paligemma_name(k): v for k, v in hf.state_dict().items()}
     result = policy.load_state_dict({k: v for k, v in state.items() if not k.startswith("backbone.paligemma.lm_head")},
                                     strict=False)  # fmt: skip
     assert not result.unexpected_keys

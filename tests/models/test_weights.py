@@ -20,12 +20,13 @@ from torch import nn
 from transformers import GemmaConfig as HFGemmaConfig
 from transformers import GemmaForCausalLM, PaliGemmaForConditionalGeneration
 
+from acot.compat import installed_paligemma_name
 from acot.config import make_config
 from acot.data.synthetic import random_observation
 from acot.models import ACoTPolicy
 from acot.models.backbone import paligemma_hf_config
 from acot.models.layers import AdaRMSNorm
-from acot.models.weights import ACOT_ONLY, WeightsError, detect_layout, load_pretrained
+from acot.models.weights import ACOT_ONLY, WeightsError, detect_layout, load_pretrained, paligemma_name
 
 TINY = make_config("acot", "tiny")
 EMBED = "backbone.paligemma.language_model.embed_tokens.weight"
@@ -59,7 +60,7 @@ def test_hf_paligemma_folder_loads_into_the_vlm(hf_paligemma):
     assert report.layout == "hf_paligemma" and not report.missing and not report.mismatched
     assert all(n.startswith("backbone.") for n in report.loaded)
     assert {n.split(".")[0] for n in report.initialized} == {"head", "ear", "iar", "agp"}
-    theirs = {"backbone.paligemma." + k.removeprefix("model."): v for k, v in hf.state_dict().items()}
+    theirs = {"backbone.paligemma." + paligemma_name(k): v for k, v in hf.state_dict().items()}
     _equal(policy.state_dict(), theirs, [n for n in policy.state_dict() if n.startswith("backbone.")])
     # The loaded vision tower + projector compute what the transformers model computes.
     obs = random_observation(TINY, 2, torch.Generator().manual_seed(0))
@@ -76,7 +77,7 @@ def _old_hf_shards(hf, folder):
     folder.mkdir(exist_ok=True)
     old = {}
     for k, v in hf.state_dict().items():
-        k = k.removeprefix("model.").replace("vision_tower.", "vision_tower.vision_model.", 1)
+        k = paligemma_name(k).replace("vision_tower.", "vision_tower.vision_model.", 1)
         old[k.replace("language_model.", "language_model.model.", 1)] = v.clone()
     keys = sorted(old)
     half = len(keys) // 2
@@ -103,7 +104,8 @@ def test_old_hf_layout_in_shards(hf_paligemma, tmp_path):
 def _openpi_name(name: str) -> str:
     """This project's name -> openpi's PyTorch name (PI0Pytorch.state_dict(), transformers 5.x PaliGemma)."""
     if name.startswith("backbone.paligemma."):
-        return "paligemma_with_expert.paligemma.model." + name.removeprefix("backbone.paligemma.")
+        hf_name = "paligemma_with_expert.paligemma.model." + name.removeprefix("backbone.paligemma.")
+        return installed_paligemma_name(hf_name)  # the module tree is transformers' own
     if name.startswith("head.expert."):
         return "paligemma_with_expert.gemma_expert.model." + name.removeprefix("head.expert.")
     return name.removeprefix("head.")
@@ -304,7 +306,7 @@ def test_a_larger_paligemma_vocabulary_keeps_its_first_rows(tmp_path):
     summary = report.summary()
     assert f"text_config.vocab_size {ours + 64}" in summary and "truncated" in summary, summary
     # The other tensors load as usual.
-    theirs = {"backbone.paligemma." + k.removeprefix("model."): v for k, v in hf.state_dict().items()}
+    theirs = {"backbone.paligemma." + paligemma_name(k): v for k, v in hf.state_dict().items()}
     _equal(policy.state_dict(), theirs, [n for n in report.loaded if n != EMBED])
 
 

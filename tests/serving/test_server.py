@@ -1,72 +1,19 @@
 """The websocket policy server with real clients: round trips, bad input, concurrency, API keys, /healthz."""
 
-import asyncio
 import http.client
+import logging
 import threading
 
 import msgpack
 import numpy as np
 import pytest
-from websockets.exceptions import InvalidStatus
+from websockets.exceptions import ConnectionClosed, InvalidStatus
 
-from acot.cli import main
-from acot.data.dataset import DataConfig
 from acot.policy import CheckpointPolicy
 from acot.serving.client import PolicyClient, ServerError
 from acot.serving.server import PolicyServer, ServeConfig
 from acot.serving.wire import WireError, packb, unpackb
-from acot.training.checkpoint import latest_checkpoint
-from acot.training.train import TrainConfig, train
-from tests.data.helpers import write_dataset
-
-
-@pytest.fixture(scope="module")
-def checkpoint(tmp_path_factory):
-    root = write_dataset(tmp_path_factory.mktemp("data") / "ds", episodes=2, length=12)
-    main(["stats", "--root", str(root)])
-    out = tmp_path_factory.mktemp("run")
-    cfg = TrainConfig(data=DataConfig(root=str(root)), out_dir=str(out), steps=1, batch_size=2, save_every=1,
-                      device="cpu", tensorboard=False)  # fmt: skip
-    train(cfg, progress=False)
-    return latest_checkpoint(out)
-
-
-class Running:
-    """A server on a free port in a background thread with its own event loop."""
-
-    def __init__(self, policy, cfg: ServeConfig):
-        self.server = PolicyServer(policy, cfg)
-        self._ready = threading.Event()
-        self._loop = asyncio.new_event_loop()
-        self._thread = threading.Thread(target=self._run, daemon=True)
-        self._thread.start()
-        assert self._ready.wait(30), "server did not start"
-        self.port = self.server.port
-
-    def _run(self):
-        asyncio.set_event_loop(self._loop)
-
-        async def main():
-            self._stop = asyncio.Event()
-            ready = asyncio.Event()
-            task = asyncio.create_task(self.server.serve(ready, self._stop))
-            await ready.wait()
-            self._ready.set()
-            await task
-
-        self._loop.run_until_complete(main())
-
-    def close(self):
-        self._loop.call_soon_threadsafe(self._stop.set)
-        self._thread.join(10)
-
-
-def frame(policy, rng=None):
-    rng = rng or np.random.default_rng(0)
-    out = {k: rng.integers(0, 255, (24, 30, 3), dtype=np.uint8) for k in policy.spec["cameras"].values()}
-    out["observation.state"] = rng.normal(size=4).astype(np.float32)
-    out["prompt"] = "reach goal 1"
-    return out
+from tests.serving.helpers import Running, frame
 
 
 @pytest.fixture(scope="module")
@@ -151,9 +98,13 @@ def test_api_key_and_healthz(checkpoint):
             PolicyClient("127.0.0.1", running.port, api_key="wrong")
         with PolicyClient.from_url(f"ws://127.0.0.1:{running.port}?api_key=s3cret") as client:
             assert client.infer(frame(policy))["actions"].shape == (10, 4)
+        for path in ("/healthz", "/healthz?x=1"):  # a load balancer's probe may add a query string
+            conn = http.client.HTTPConnection("127.0.0.1", running.port, timeout=10)
+            conn.request("GET", path)
+            assert conn.getresponse().status == 200, path
         conn = http.client.HTTPConnection("127.0.0.1", running.port, timeout=10)
-        conn.request("GET", "/healthz")
-        assert conn.getresponse().status == 200
+        conn.request("GET", "/other?healthz")
+        assert conn.getresponse().status == 401
     finally:
         running.close()
 
@@ -170,8 +121,33 @@ def test_openpi_style_client_keys_are_repacked(checkpoint):
                   "observation/state": f["observation.state"], "prompt": f["prompt"]}  # fmt: skip
         with PolicyClient("127.0.0.1", running.port) as client:
             assert client.infer(openpi)["actions"].shape == (10, 4)
+            # The metadata and the errors speak the client's names, not the checkpoint's.
+            assert client.metadata["frame_keys"] == ["observation/image", "observation/wrist_image",
+                                                     "observation/state", "prompt"]  # fmt: skip
+            no_state = {k: v for k, v in openpi.items() if k != "observation/state"}
+            with pytest.raises(ServerError, match=r"lacks \['observation/state'\]") as info:
+                client.infer(no_state)
+            assert "observation.state" not in str(info.value)
+            with pytest.raises(ServerError, match=r"'observation/state' must be .* shape \(4,\)"):
+                client.infer({**openpi, "observation/state": np.zeros(3, np.float32)})
+            with pytest.raises(ServerError, match=r"'observation/image' must be uint8"):
+                client.infer({**openpi, "observation/image": np.zeros((4, 4), np.uint8)})
+            # Both names of one field: which one would the model see? Neither; the client is told.
+            for both in ({**openpi, cams[0]: f[cams[0]]}, {**openpi, "observation.state": f["observation.state"]}):
+                with pytest.raises(ServerError, match="bad request: request carries both"):
+                    client.infer(both)
+            assert client.infer(openpi)["actions"].shape == (10, 4)
     finally:
         running.close()
+
+
+def test_repack_names_must_fit_the_policy(checkpoint):
+    policy = CheckpointPolicy(checkpoint)
+    with pytest.raises(ValueError, match="does not read"):
+        PolicyServer(policy, ServeConfig(repack={"observation/image": "observation.images.frnt"}))
+    cam = policy.spec["cameras"]["base_0_rgb"]
+    with pytest.raises(ValueError, match="maps both"):
+        PolicyServer(policy, ServeConfig(repack={"a": cam, "b": cam}))
 
 
 def test_wire_format_is_openpis():
@@ -187,3 +163,82 @@ def test_wire_format_is_openpis():
         unpackb(msgpack.packb({b"__ndarray__": True, b"data": b"123", b"dtype": "<f4", b"shape": [2]}))
     with pytest.raises(WireError, match="not accepted"):
         unpackb(msgpack.packb({b"__ndarray__": True, b"data": b"", b"dtype": "|O", b"shape": [0]}))
+
+
+def _npscalar(data, dtype: str) -> dict:
+    return {b"__npgeneric__": True, b"data": data, b"dtype": dtype}
+
+
+def _ndarray(shape, dtype: str = "<f4", data: bytes = b"") -> dict:
+    return {b"__ndarray__": True, b"data": data, b"dtype": dtype, b"shape": shape}
+
+
+def test_holes_a_client_and_a_fuzzer_found_are_bad_requests(served):
+    """Each of these once escaped as an OverflowError (connection closed with 1011), an internal error, or was
+    silently accepted (a (1,) state broadcast over four dims, a datetime state, a 15 MB prompt tokenized)."""
+    policy, running = served
+    good = frame(policy)
+    cam = policy.spec["cameras"]["base_0_rgb"]
+    state = "observation.state"
+    cases = {
+        "int8 scalar out of range": ({**good, "extra": _npscalar(1000, "|i1")}, "1000 does not fit dtype int8"),
+        "uint scalar below zero": ({**good, state: _npscalar(-1, "<u2")}, "does not fit dtype uint16"),
+        "int64 scalar too big": ({**good, "extra": _npscalar(2**64 - 1, "<i8")}, "does not fit dtype int64"),
+        "float16 overflow": ({**good, "extra": _npscalar(1e10, "<f2")}, "does not fit dtype float16"),
+        "shape holding inf": ({**good, state: _ndarray([float("inf")])}, "shape must be a list of non-negative"),
+        "negative shape": ({**good, state: _ndarray([-1], data=b"\0" * 16)}, "non-negative integers"),
+        "shape of floats": ({**good, state: _ndarray([4.0], data=b"\0" * 16)}, "non-negative integers"),
+        "dtype None": ({**good, state: {**_ndarray([4], data=b"\0" * 16), b"dtype": None}}, "dtype string"),
+        "state of one value": ({**good, state: np.array([5.0], np.float32)}, r"shape \(4,\)"),
+        "state of five values": ({**good, state: np.zeros(5, np.float32)}, r"shape \(4,\)"),
+        "datetime state": ({**good, state: np.zeros(4, "datetime64[s]")}, r"integer or float\), got datetime64"),
+        "string state": ({**good, state: np.array(list("abcd"))}, "integer or float"),
+        "bool list state": ({**good, state: [True, False, True, 1]}, "must be a numeric vector"),
+        "2-D state": ({**good, state: np.zeros((1, 4), np.float32)}, r"shape \(4,\)"),
+        "long prompt": ({**good, "prompt": "x" * 50_000}, "50000 characters exceeds the server's limit of 2000"),
+        "0x0 image": ({**good, cam: np.zeros((0, 0, 3), np.uint8)}, r"h, w > 0, got uint8 \(0, 0, 3\)"),
+        "0xW image": ({**good, cam: np.zeros((0, 30, 3), np.uint8)}, r"h, w > 0, got uint8 \(0, 30, 3\)"),
+        "Hx0 image": ({**good, cam: np.zeros((24, 0, 3), np.uint8)}, "h, w > 0"),
+        "seed not an integer": ({**good, "seed": 1.5}, "'seed' must be an integer"),
+        "negative seed": ({**good, "seed": -3}, "'seed' must be an integer"),
+        "integer keys": ({**good, 7: 1}, "request keys must be strings"),
+    }
+    with PolicyClient("127.0.0.1", running.port) as client:
+        for name, (payload, message) in cases.items():
+            with pytest.raises(ServerError, match=f"^bad request: .*{message}"):
+                client.send_raw(packb(payload))
+            assert client.infer(good)["actions"].shape == (10, 4), f"server stopped answering after {name}"
+        # What stays valid: an integer state, a list state, a seed, byte keys (other msgpack encoders).
+        for ok in ({**good, state: np.arange(4, dtype=np.int16)}, {**good, state: [0.1, 0.2, 0.3, 0.4]},
+                   {**good, "seed": np.uint32(7)}, {k.encode(): v for k, v in good.items()}):  # fmt: skip
+            assert client.infer(ok)["actions"].shape == (10, 4)
+
+
+def test_frames_beyond_four_times_the_limit_close_that_connection_with_1009(served):
+    """What README says: up to --max-frame-mb served, up to 4x a text reply, above 4x closed (1009) unread."""
+    policy, running = served
+    limit = running.server.max_bytes
+    with PolicyClient("127.0.0.1", running.port) as other, PolicyClient("127.0.0.1", running.port) as client:
+        with pytest.raises(ServerError, match="exceeds the server limit"):
+            client.send_raw(b"\x00" * (4 * limit))
+        with pytest.raises(ConnectionClosed) as info:
+            client.send_raw(b"\x00" * (4 * limit + 1))
+        assert info.value.rcvd is not None and info.value.rcvd.code == 1009
+        assert other.infer(frame(policy))["actions"].shape == (10, 4)  # the other connection is untouched
+
+
+def test_a_log_line_per_n_requests_with_rolling_latency_and_batch_size(checkpoint, caplog):
+    policy = CheckpointPolicy(checkpoint)
+    with caplog.at_level(logging.INFO, logger="acot.serve"):
+        with Running(policy, ServeConfig(host="127.0.0.1", port=0, log_every=3)) as running:
+            with PolicyClient("127.0.0.1", running.port) as client:
+                for i in range(7):
+                    if i == 1:
+                        with pytest.raises(ServerError):
+                            client.infer({"prompt": "no images"})
+                    else:
+                        client.infer(frame(policy))
+    lines = [r.getMessage() for r in caplog.records if r.getMessage().startswith("requests ")]
+    assert len(lines) == 2, lines
+    assert lines[0].startswith("requests 3 (errors 1) | last 3: p50 ") and "mean batch 1.0" in lines[0]
+    assert lines[1].startswith("requests 6 (errors 1) | last 3: p50 ") and " ms p99 " in lines[1]

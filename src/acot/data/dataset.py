@@ -151,10 +151,8 @@ class ACoTDataset(torch.utils.data.Dataset):
             # check_stats_meta) normalized it with the action statistics; evaluating such a checkpoint keeps that.
             self._reference_key = normalizer.reference_key(cfg.action_key)
         self._episode_end = np.zeros(len(self.ds), dtype=np.int64)
-        self._task = np.zeros(len(self.ds), dtype=np.int64)
-        for i, ep in enumerate(self.ds.episodes):
+        for ep in self.ds.episodes:
             self._episode_end[ep.start : ep.start + ep.length] = ep.start + ep.length
-            self._task[ep.start : ep.start + ep.length] = i
 
     def __len__(self) -> int:
         return len(self.ds)
@@ -172,7 +170,7 @@ class ACoTDataset(torch.utils.data.Dataset):
         out = {key: self.ds.image(key, row) for key in self.cameras.values()}
         if self.state is not None:
             out[self.cfg.state_key] = self.state[row]
-        out["prompt"] = self.ds.episodes[self._task[row]].task
+        out["prompt"] = self.ds.task(row)  # the frame's own task: LeRobot episodes may switch tasks
         return out
 
     def __getitem__(self, item: int | tuple[int, int]) -> dict:

@@ -60,3 +60,67 @@ def summarize(results: list[dict]) -> dict:
         out["tasks"][task] = block([r for r in results if r["task"] == task])
     out["overall"] = block(results)
     return out
+
+
+# ------------------------------------------------------------------------------------------------ paired comparisons
+def paired_bootstrap(
+    a: np.ndarray,
+    b: np.ndarray | None = None,
+    strata: list | np.ndarray | None = None,
+    resamples: int = 10_000,
+    seed: int = 0,
+    level: float = 0.95,
+) -> dict:
+    """Mean of a - b with a two-way bootstrap interval; b=None gives the interval of a's own mean.
+
+    a, b: "s n" outcomes (training seeds x episode configurations; a 1-D array is one seed), paired by position:
+    a[i, j] and b[i, j] share the seed and the configuration (task, episode), so whatever makes a configuration
+    easy or hard cancels in the difference. Each replicate resamples the seeds and, within each stratum (the task
+    of each column), the configurations, independently and with replacement: both the seeds (which models got
+    trained) and the configurations (which starts got drawn) are sources of variance. With one seed only the
+    configurations are resampled. Percentile interval. -> {"mean", "ci95": [lo, hi], "seeds", "configs"}.
+    """
+    a = np.atleast_2d(np.asarray(a, dtype=np.float64))
+    d = a if b is None else a - _paired_like(a, b)
+    s, n = d.shape
+    if s == 0 or n == 0:
+        raise ValueError(f"paired_bootstrap needs at least one seed and one configuration, got shape {d.shape}")
+    if resamples <= 0 or not 0 < level < 1:
+        raise ValueError(f"resamples must be positive and level in (0, 1), got {resamples}, {level}")
+    groups = [np.arange(n)] if strata is None else _strata(strata, n)
+    rng = np.random.default_rng(seed)
+    rows = rng.multinomial(s, np.full(s, 1 / s), size=resamples) if s > 1 else np.ones((resamples, 1))
+    cols = np.zeros((resamples, n))
+    for g in groups:
+        cols[:, g] = rng.multinomial(len(g), np.full(len(g), 1 / len(g)), size=resamples)
+    means = np.einsum("bs,sn,bn->b", rows, d, cols) / (s * n)
+    lo, hi = np.quantile(means, [(1 - level) / 2, (1 + level) / 2])
+    return {"mean": float(d.mean()), "ci95": [float(lo), float(hi)], "seeds": s, "configs": n}
+
+
+def _paired_like(a: np.ndarray, b) -> np.ndarray:
+    b = np.atleast_2d(np.asarray(b, dtype=np.float64))
+    if b.shape != a.shape:
+        raise ValueError(f"paired outcomes must have the same shape (seeds x configurations): {a.shape} vs {b.shape}")
+    return b
+
+
+def _strata(strata, n: int) -> list[np.ndarray]:
+    labels = np.asarray(strata)
+    if labels.shape != (n,):
+        raise ValueError(f"strata must label each of the {n} configurations, got shape {labels.shape}")
+    return [np.flatnonzero(labels == value) for value in dict.fromkeys(labels.tolist())]
+
+
+def mcnemar_exact(a, b) -> dict:
+    """Exact McNemar test of paired binary outcomes (any shape, paired by position): only the discordant pairs
+    count, and under "no difference" each is a's win with probability 1/2. -> {"a_only", "b_only", "p"} with the
+    two-sided p = min(1, 2 P(Binomial(a_only + b_only, 1/2) <= min(a_only, b_only))). Pairs are treated as
+    independent: pooling pairs of several training seeds ignores the seed's variance (use paired_bootstrap)."""
+    x, y = np.asarray(a).astype(bool), np.asarray(b).astype(bool)
+    if x.shape != y.shape:
+        raise ValueError(f"paired outcomes must have the same shape: {x.shape} vs {y.shape}")
+    a_only, b_only = int((x & ~y).sum()), int((~x & y).sum())
+    n, k = a_only + b_only, min(a_only, b_only)
+    tail = sum(math.comb(n, i) for i in range(k + 1)) / 2**n  # exact integers, one correctly rounded division
+    return {"a_only": a_only, "b_only": b_only, "p": min(1.0, 2 * tail)}

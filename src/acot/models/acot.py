@@ -5,7 +5,9 @@
 
 Training: one prefix pass; one shared t per sample for the EAR and the head (as the official code); the EAR is
 trained by flow matching on the reference chunk; Z_ex is the EAR's action_in_proj of the ground-truth reference
-(teacher forcing), so the head loss reaches the EAR through that projection only.
+(teacher forcing), so the head loss reaches the EAR through that projection only. `cfg.head_reference` can
+replace that reference for part of each batch (the EAR's no-grad sample, the truth plus noise, the EAR's detached
+one-step estimate: `head_reference` below); the default is the official teacher forcing, untouched.
 Inference: one prefix pass reused by every denoising step; the EAR integrates its reference, which is embedded
 once; the IAR features are computed once; the head integrates.
 With EAR and IAR both off this is pi0.5 (or pi0), and the loss is the head loss alone.
@@ -13,12 +15,14 @@ With EAR and IAR both off this is pi0.5 (or pi0), and the loss is the head loss 
 
 from __future__ import annotations
 
+import dataclasses
 import functools
+import math
 
 import torch
 from torch import nn
 
-from acot.config import ModelConfig
+from acot.config import HeadReferenceConfig, ModelConfig
 from acot.models.agp import make_agp
 from acot.models.backbone import PrefixCache, VLMBackbone
 from acot.models.ear import ExplicitActionReasoner
@@ -26,6 +30,65 @@ from acot.models.expert import FlowDenoiser, Guide
 from acot.models.flow import euler_times, interpolate, masked_mse, sample_time, velocity_target
 from acot.models.iar import ImplicitActionReasoner
 from acot.types import ActionTargets, Observation
+
+
+# ------------------------------------------------------------------------------------------------ head reference
+def one_step_estimate(x_t: torch.Tensor, velocity: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+    """The clean chunk a velocity implies in one step: x_t = t noise + (1 - t) x_0 and v = noise - x_0 give
+    x_0 = x_t - t v (exact for the true velocity). x_t, velocity "b r a"; t "b"."""
+    return x_t - t.to(x_t.dtype)[:, None, None] * velocity
+
+
+def noisy_reference(reference: torch.Tensor, noise: torch.Tensor, std: tuple[float, ...]) -> torch.Tensor:
+    """reference + noise * std[d] on each leading action dim d < len(std); the other dims unchanged. "b r a"."""
+    scale = torch.zeros(reference.shape[-1], dtype=reference.dtype, device=reference.device)
+    scale[: len(std)] = torch.tensor(std, dtype=reference.dtype, device=reference.device)
+    return reference + noise.to(reference.dtype) * scale
+
+
+def guided_rows(fraction: float, batch: int) -> int:
+    """How many samples of a batch (its first ones) get the option's reference: round(fraction * batch)."""
+    return min(batch, math.floor(fraction * batch + 0.5))
+
+
+def head_reference(
+    opt: HeadReferenceConfig,
+    truth: torch.Tensor,
+    noise: torch.Tensor,
+    x_t: torch.Tensor,
+    velocity: torch.Tensor,
+    t: torch.Tensor,
+    sample=None,
+) -> torch.Tensor:
+    """The reference "b r a" that guides the head in training: the first guided_rows(opt.fraction, b) samples get
+    the option's, the rest the ground truth `truth`. The inputs are those of the EAR's training pass: its noise,
+    x_t, predicted velocity and t; sample(rows) -> the EAR's no-grad sample of the first `rows` samples.
+
+    No extra randomness: the EAR sample starts from, and the noisy truth is perturbed by, the pass's own reference
+    noise (the head never sees the EAR's x_t, and neither path carries gradient into the EAR's loss), so a
+    training step stays a pure function of the injected noise and time (exact resume, deterministic tests)."""
+    rows = guided_rows(opt.fraction, truth.shape[0])
+    if opt.mode == "teacher" or rows == 0:
+        return truth
+    if opt.mode == "noisy_truth":
+        other = noisy_reference(truth[:rows], noise[:rows], opt.noise_std)
+    elif opt.mode == "ear_one_step":
+        # Detached: the head loss must not reshape the EAR's velocity field (its sampler at inference); it still
+        # trains the EAR's action_in_proj through Z_ex, as under teacher forcing.
+        other = one_step_estimate(x_t[:rows], velocity[:rows], t[:rows]).detach()
+    elif opt.mode == "ear_sample":
+        other = sample(rows)
+    else:
+        raise ValueError(f"unknown head reference mode {opt.mode!r}")
+    other = other.to(truth.dtype)
+    return other if rows == truth.shape[0] else torch.cat([other, truth[rows:]])
+
+
+def first_rows(cache: PrefixCache, rows: int) -> PrefixCache:
+    """The cache of the batch's first `rows` samples."""
+    return dataclasses.replace(cache, keys=tuple(k[:rows] for k in cache.keys),
+                               values=tuple(v[:rows] for v in cache.values), mask=cache.mask[:rows],
+                               next_position=cache.next_position[:rows])  # fmt: skip
 
 
 class ACoTPolicy(nn.Module):
@@ -48,7 +111,7 @@ class ACoTPolicy(nn.Module):
     ) -> Guide | None:
         if self.agp is None:
             return None
-        return functools.partial(self.agp, z_ex=z_ex, z_ex_valid=z_ex_valid, z_im=z_im, query_valid=query_valid)
+        return self.agp.guide(z_ex, z_ex_valid, z_im, query_valid)  # the guidance's keys/values projected once
 
     def _check_chunk(self, name: str, x: torch.Tensor | None, horizon: int, batch: int) -> None:
         expected = (batch, horizon, self.cfg.action_dim)
@@ -91,11 +154,14 @@ class ACoTPolicy(nn.Module):
             ref = targets.reference.float()
             if ref_noise is None:
                 ref_noise = torch.randn(ref.shape, generator=generator, device=device)
-            v_ref = self.ear.velocity(
-                interpolate(ref, ref_noise, t), t, cache, valid=targets.reference_valid, state=state
-            )
+            x_ref = interpolate(ref, ref_noise, t)
+            v_ref = self.ear.velocity(x_ref, t, cache, valid=targets.reference_valid, state=state)
             loss_ref = masked_mse(v_ref, velocity_target(ref, ref_noise), targets.reference_valid, targets.dim_mask)
-            z_ex = self.ear.embed(ref)  # teacher forcing: the ground-truth reference guides the head
+            guide_ref = ref  # teacher forcing (official): the ground-truth reference guides the head
+            if cfg.head_reference.mode != "teacher":
+                guide_ref = head_reference(cfg.head_reference, ref, ref_noise, x_ref, v_ref, t,
+                                           functools.partial(self._ear_sample, cache, state, ref_noise))  # fmt: skip
+            z_ex = self.ear.embed(guide_ref)
         actions = targets.actions.float()
         if noise is None:
             noise = torch.randn(actions.shape, generator=generator, device=device)
@@ -106,6 +172,14 @@ class ACoTPolicy(nn.Module):
             return {"loss": loss_head, "loss_head": loss_head, "loss_ref": torch.zeros_like(loss_head)}
         loss = cfg.loss_weight_ref * loss_ref + cfg.loss_weight_head * loss_head
         return {"loss": loss, "loss_head": loss_head, "loss_ref": loss_ref}
+
+    @torch.no_grad()
+    def _ear_sample(self, cache: PrefixCache, state, noise: torch.Tensor, rows: int) -> torch.Tensor:
+        """The EAR's reference for the first `rows` samples, integrated from `noise` in
+        cfg.head_reference.sample_steps Euler steps, as at inference (no step mask), without gradient."""
+        velocity = functools.partial(self.ear.velocity, cache=first_rows(cache, rows),
+                                     state=None if state is None else state[:rows])  # fmt: skip
+        return self._integrate(velocity, noise[:rows].float(), self.cfg.head_reference.sample_steps)
 
     # ------------------------------------------------------------------------------------------------ inference
     @torch.no_grad()
@@ -135,7 +209,7 @@ class ACoTPolicy(nn.Module):
             coarse = torch.randn(shape, generator=generator, device=device) if ref_noise is None else ref_noise
             self._check_chunk("ref_noise", coarse, cfg.reference.horizon, b)
             coarse = self._integrate(
-                functools.partial(self.ear.velocity, cache=cache, state=state),
+                self.ear.velocity_field(cache, cfg.reference.horizon, state=state),
                 coarse.float(),
                 ref_num_steps or cfg.reference.num_steps,
             )
@@ -147,7 +221,7 @@ class ACoTPolicy(nn.Module):
         self._check_chunk("noise", x, cfg.head.horizon, b)
         guide = self._guide(z_ex, None, z_im, None)
         x = self._integrate(
-            functools.partial(self.head, cache=cache, state=state, guide=guide),
+            self.head.velocity_field(cache, cfg.head.horizon, state=state, guide=guide),
             x.float(),
             num_steps or cfg.head.num_steps,
         )

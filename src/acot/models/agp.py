@@ -17,6 +17,9 @@ Either way h ("b t d") is the head expert's input; [.;.] concatenates per action
 
 from __future__ import annotations
 
+import functools
+from collections.abc import Callable
+
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -39,10 +42,16 @@ class MultiHeadAttention(nn.Module):
 
     def forward(self, q, k, v, kv_valid: torch.Tensor | None = None) -> torch.Tensor:
         """q "b t d", k/v "b r d", kv_valid "b r" bool (None: attend to all)."""
-        h = self.num_heads
-        q, k, v = (split_heads(f(x), h) for f, x in ((self.query, q), (self.key, k), (self.value, v)))
+        return self.attend(q, self.keys_values(k, v), kv_valid)
+
+    def keys_values(self, k: torch.Tensor, v: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """ "b r d" -> projected keys and values "b h r e" (what `attend` needs of the guidance)."""
+        return split_heads(self.key(k), self.num_heads), split_heads(self.value(v), self.num_heads)
+
+    def attend(self, q, kv: tuple[torch.Tensor, torch.Tensor], kv_valid: torch.Tensor | None = None) -> torch.Tensor:
+        q = split_heads(self.query(q), self.num_heads)
         mask = None if kv_valid is None else kv_valid[:, None, None, :]
-        return self.out(merge_heads(F.scaled_dot_product_attention(q, k, v, attn_mask=mask)))
+        return self.out(merge_heads(F.scaled_dot_product_attention(q, *kv, attn_mask=mask)))
 
 
 class UnifiedAttention(nn.Module):
@@ -56,8 +65,14 @@ class UnifiedAttention(nn.Module):
         self.fc_out = nn.Linear(hidden, out)
 
     def forward(self, x: torch.Tensor, z: torch.Tensor, z_valid: torch.Tensor | None = None) -> torch.Tensor:
-        k, v = self.kv_proj(z).chunk(2, dim=-1)
-        return self.fc_out(self.attn(self.q_proj(x), k, v, z_valid))
+        return self.attend(x, self.keys_values(z), z_valid)
+
+    def keys_values(self, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The part that depends on z alone: computed once per chunk when z is fixed over the Euler steps."""
+        return self.attn.keys_values(*self.kv_proj(z).chunk(2, dim=-1))
+
+    def attend(self, x: torch.Tensor, kv, z_valid: torch.Tensor | None = None) -> torch.Tensor:
+        return self.fc_out(self.attn.attend(self.q_proj(x), kv, z_valid))
 
 
 class LinearMLP(nn.Module):
@@ -96,17 +111,28 @@ class OfficialAGP(nn.Module):
         """query "b t d", z_ex "b r d_ear", z_im "b n d"; z_ex_valid "b r" / query_valid "b t" mask padded steps
         as keys. The official code has no masks because its steps past the episode end repeat the last frame
         and count as valid (the default data pipeline): with all-valid masks this is exactly the official AGP."""
+        return self.guide(z_ex, z_ex_valid, z_im, query_valid)(query)
+
+    def guide(self, z_ex=None, z_ex_valid=None, z_im=None, query_valid=None) -> Callable[[torch.Tensor], torch.Tensor]:
+        """query -> head input, with the guidance's keys and values projected once (they are the same at every
+        Euler step of the head)."""
         check_guidance(self, z_ex, z_im)
+        kv_ex = None if z_ex is None else self.explicit_action_reasoner.keys_values(z_ex)
+        kv_im = None if z_im is None else self.implicit_action_reasoner_interact.keys_values(z_im)
+        return functools.partial(self._guided, kv_ex=kv_ex, z_ex_valid=z_ex_valid, kv_im=kv_im,
+                                 query_valid=query_valid)  # fmt: skip
+
+    def _guided(self, query, kv_ex, z_ex_valid, kv_im, query_valid) -> torch.Tensor:
         if self.both:
-            s_ex = self.explicit_action_reasoner(query, z_ex, z_ex_valid)
+            s_ex = self.explicit_action_reasoner.attend(query, kv_ex, z_ex_valid)
             ex = self.explicit_action_reason_proj(torch.cat([query, s_ex], dim=-1))
-            im = torch.cat([query, self.implicit_action_reasoner_interact(query, z_im)], dim=-1)
+            im = torch.cat([query, self.implicit_action_reasoner_interact.attend(query, kv_im)], dim=-1)
             fused = torch.cat([ex, self.implicit_action_reason_proj(im)], dim=-1)
             return self.action_reasoning_fusion(fused, fused, query_valid)
-        if z_ex is not None:
-            guided = self.explicit_action_reasoner(query, z_ex, z_ex_valid)
+        if kv_ex is not None:
+            guided = self.explicit_action_reasoner.attend(query, kv_ex, z_ex_valid)
         else:
-            guided = self.implicit_action_reasoner_interact(query, z_im)
+            guided = self.implicit_action_reasoner_interact.attend(query, kv_im)
         return self.action_reasoning_fusion(torch.cat([query, guided], dim=-1))
 
 
@@ -166,6 +192,9 @@ class ResidualAGP(nn.Module):
             "ref_time", torch.arange(cfg.reference.horizon) * float(cfg.reference.shift), persistent=False
         )
 
+    def guide(self, z_ex=None, z_ex_valid=None, z_im=None, query_valid=None) -> Callable[[torch.Tensor], torch.Tensor]:
+        return functools.partial(self, z_ex=z_ex, z_ex_valid=z_ex_valid, z_im=z_im, query_valid=query_valid)
+
     def forward(self, query, z_ex=None, z_ex_valid=None, z_im=None, query_valid=None) -> torch.Tensor:
         """query "b t d" (noisy action tokens), z_ex "b r d_ear", z_ex_valid "b r", z_im "b n d", query_valid "b t"."""
         check_guidance(self, z_ex, z_im)
@@ -184,5 +213,6 @@ def check_guidance(agp: nn.Module, z_ex: torch.Tensor | None, z_im: torch.Tensor
 
 
 def make_agp(cfg: ModelConfig) -> nn.Module:
-    """The configured AGP variant; forward(query, z_ex, z_ex_valid, z_im, query_valid) -> head input "b t d"."""
+    """The configured AGP variant; forward(query, z_ex, z_ex_valid, z_im, query_valid) -> head input "b t d";
+    guide(z_ex, z_ex_valid, z_im, query_valid) -> that as a function of the query alone."""
     return OfficialAGP(cfg) if cfg.agp == "official" else ResidualAGP(cfg)

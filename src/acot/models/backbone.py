@@ -9,14 +9,14 @@ and MLP are never needed (nothing reads the prefix hidden states after the final
 from __future__ import annotations
 
 import functools
-import math
 from dataclasses import dataclass
 
 import torch
 from torch import nn
 from transformers import GemmaConfig as HFGemmaConfig
-from transformers import PaliGemmaConfig, PaliGemmaModel, SiglipVisionConfig
+from transformers import PaliGemmaConfig, SiglipVisionConfig
 
+from acot.compat import paligemma_model, scaled_token_embeddings
 from acot.config import ModelConfig
 from acot.models.layers import attention, merge_heads, rope, rope_tables, split_heads
 from acot.types import Observation
@@ -67,18 +67,6 @@ def paligemma_hf_config(cfg: ModelConfig) -> PaliGemmaConfig:
     )
 
 
-def text_embeddings(embed_tokens: nn.Embedding, tokens: torch.Tensor) -> torch.Tensor:
-    """Gemma token embeddings, scaled by sqrt(width) exactly once; PaliGemma's image tokens are not scaled.
-
-    transformers 5.x builds `embed_tokens` as a `GemmaTextScaledWordEmbedding` that scales in its forward (in the
-    weight dtype, as openpi's `lang_emb * sqrt(width)` does); a plain `nn.Embedding` (older transformers) does not.
-    """
-    emb = embed_tokens(tokens)
-    if hasattr(embed_tokens, "embed_scale"):
-        return emb
-    return emb * torch.tensor(math.sqrt(embed_tokens.embedding_dim), dtype=emb.dtype)
-
-
 def prefix_layer(layer: nn.Module, g, h: torch.Tensor, positions, attn_mask: torch.Tensor, query_valid, last: bool):
     """One Gemma decoder layer over the prefix "b p d"; -> (h, K "b kv p dh" after RoPE, V "b kv p dh").
 
@@ -113,7 +101,7 @@ class VLMBackbone(nn.Module):
     def __init__(self, cfg: ModelConfig):
         super().__init__()
         self.cfg = cfg
-        self.paligemma = PaliGemmaModel(paligemma_hf_config(cfg))
+        self.paligemma = paligemma_model(paligemma_hf_config(cfg))  # one SigLIP module tree on every version
         # Nothing reads the prefix hidden states after the last layer's K/V: its attention output, MLP and the
         # final norm never run, so they take no gradient (and DDP does not wait for one).
         lm = self.paligemma.language_model
@@ -159,8 +147,9 @@ class VLMBackbone(nn.Module):
         img = img.view(len(cfg.image_keys), b, *img.shape[1:]).transpose(0, 1).flatten(1, 2)  # "b (n p) d"
         per_image = cfg.vision.tokens_per_image
         img_mask = torch.stack([obs.image_masks[k].bool() for k in cfg.image_keys], dim=1)  # "b n"
-        img_mask = img_mask.repeat_interleave(per_image, dim=1)
-        txt = text_embeddings(self.language_model.embed_tokens, obs.tokens)
+        # expand + flatten, not repeat_interleave: no host round trip, so the prefix can be captured in a CUDA graph
+        img_mask = img_mask[:, :, None].expand(-1, -1, per_image).flatten(1)
+        txt = scaled_token_embeddings(self.language_model.embed_tokens, obs.tokens)  # PaliGemma's images: unscaled
         return torch.cat([img, txt.to(img.dtype)], dim=1), torch.cat([img_mask, obs.token_mask.bool()], dim=1)
 
     def forward(self, obs: Observation) -> PrefixCache:

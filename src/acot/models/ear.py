@@ -36,6 +36,10 @@ class ExplicitActionReasoner(nn.Module):
         """Noisy reference "b r a", time "b" -> velocity "b r a"."""
         return self.denoiser(x_t, t, cache, valid=valid, state=state)
 
+    def velocity_field(self, cache: PrefixCache, horizon: int, *, state: torch.Tensor | None = None):
+        """(x_t, t) -> velocity, for sampling: what is the same at every Euler step is computed once."""
+        return self.denoiser.velocity_field(cache, horizon, state=state)
+
     def embed(self, reference: torch.Tensor) -> torch.Tensor:
         """Reference trajectory "b r a" -> Z_ex "b r d_ear"."""
         proj = self.denoiser.action_in_proj

@@ -9,7 +9,9 @@ are each one `FlowDenoiser`. Module and parameter names follow openpi's PyTorch 
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
+from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
@@ -78,6 +80,21 @@ class ActionExpert(nn.Module):
         self.layers = nn.ModuleList(ExpertLayer(g, adarms) for _ in range(g.depth))
         self.norm = AdaRMSNorm(g.width, g.width) if adarms else RMSNorm(g.width)
 
+    def attention_inputs(self, cache: PrefixCache, positions: torch.Tensor, suffix_mask: torch.Tensor):
+        """positions "b s", suffix_mask "b s s" -> (mask "b 1 s (p+s)" over [prefix; suffix], RoPE tables)."""
+        if cache.num_layers != len(self.layers):
+            raise ValueError(f"prefix cache has {cache.num_layers} layers, the expert {len(self.layers)}")
+        b, s, _ = suffix_mask.shape
+        prefix = cache.mask[:, None, :].expand(b, s, cache.mask.shape[1])
+        mask = torch.cat([prefix, suffix_mask], dim=-1)[:, None]  # "b 1 s (p+s)"
+        return mask, rope_tables(positions, self.g.head_dim)
+
+    def run(self, x: torch.Tensor, cache: PrefixCache, mask: torch.Tensor, rope, cond: torch.Tensor | None):
+        """x "b s d" through every layer, with `attention_inputs`' mask and tables; cond "b d" -> "b s d"."""
+        for i, layer in enumerate(self.layers):
+            x = layer(x, cache.keys[i], cache.values[i], rope, mask, cond)
+        return _norm(self.norm, x, cond)[0]
+
     def forward(
         self,
         x: torch.Tensor,
@@ -87,15 +104,20 @@ class ActionExpert(nn.Module):
         cond: torch.Tensor | None,
     ) -> torch.Tensor:
         """x "b s d", positions "b s", suffix_mask "b s s" bool (query row attends to key column), cond "b d"."""
-        if cache.num_layers != len(self.layers):
-            raise ValueError(f"prefix cache has {cache.num_layers} layers, the expert {len(self.layers)}")
-        b, s, _ = x.shape
-        prefix = cache.mask[:, None, :].expand(b, s, cache.mask.shape[1])
-        mask = torch.cat([prefix, suffix_mask], dim=-1)[:, None]  # "b 1 s (p+s)"
-        positions = rope_tables(positions, self.g.head_dim)
-        for i, layer in enumerate(self.layers):
-            x = layer(x, cache.keys[i], cache.values[i], positions, mask, cond)
-        return _norm(self.norm, x, cond)[0]
+        mask, rope = self.attention_inputs(cache, positions, suffix_mask)
+        return self.run(x, cache, mask, rope, cond)
+
+
+@dataclass(frozen=True)
+class Trajectory:
+    """What every Euler step of one chunk shares, computed once by `FlowDenoiser.trajectory`: the prefix cache,
+    the suffix's attention mask "b 1 s (p+s)" over [prefix; suffix], the RoPE tables of its positions, and pi0's
+    state token "b 1 d" (None for pi0.5). None of it depends on x_t or t."""
+
+    cache: PrefixCache
+    mask: torch.Tensor
+    rope: tuple[torch.Tensor, torch.Tensor]
+    state_token: torch.Tensor | None
 
 
 class FlowDenoiser(nn.Module):
@@ -104,6 +126,8 @@ class FlowDenoiser(nn.Module):
     pi0.5 ("adarms"): tokens = action_in_proj(x_t); time -> sincos -> MLP -> adaRMS conditioning of every norm.
     pi0 ("concat"): a continuous state token first, then action_time_mlp([action_in_proj(x_t); sincos(t)]);
     the state token does not attend to the action tokens.
+    forward(x_t, t, cache) = step(x_t, t, trajectory(cache, horizon)); sampling builds the trajectory once per chunk
+    and calls `step` once per Euler step (`velocity_field`).
     """
 
     def __init__(self, cfg: ModelConfig, expert: GemmaConfig):
@@ -122,6 +146,38 @@ class FlowDenoiser(nn.Module):
         self.expert = ActionExpert(expert, self.adarms)
         self.width = w
 
+    def _suffix_mask(self, b: int, horizon: int, valid: torch.Tensor | None, device) -> torch.Tensor:
+        """ "b s s" bool: which suffix token (row) attends to which (column)."""
+        if valid is None:
+            valid = torch.ones(b, horizon, dtype=torch.bool, device=device)
+        if self.adarms:
+            return valid[:, None, :].expand(b, horizon, horizon)
+        keys_valid = torch.cat([valid.new_ones(b, 1), valid], dim=1)
+        suffix_mask = keys_valid[:, None, :].expand(b, horizon + 1, horizon + 1).clone()
+        suffix_mask[:, 0, 1:] = False  # the state token sees only the prefix and itself
+        return suffix_mask
+
+    def _state_token(self, state: torch.Tensor | None) -> torch.Tensor | None:
+        if self.adarms:
+            return None
+        if state is None:
+            raise ValueError("this pi0-style model needs observation.state (a continuous state token)")
+        return self.state_proj(state.to(self.action_in_proj.weight.dtype))[:, None, :]
+
+    def _tokens(self, x_t: torch.Tensor, t: torch.Tensor, guide: Guide | None, state_token: torch.Tensor | None):
+        """-> suffix tokens "b s d" and adaRMS conditioning "b d" (or None)."""
+        b, horizon, _ = x_t.shape
+        dtype = self.action_in_proj.weight.dtype
+        tokens = self.action_in_proj(x_t.to(dtype))
+        if guide is not None:
+            tokens = guide(tokens)
+        time_emb = sincos_time_embedding(t, self.width).to(dtype)
+        if self.adarms:
+            return tokens, F.silu(self.time_mlp_out(F.silu(self.time_mlp_in(time_emb))))
+        mixed = torch.cat([tokens, time_emb[:, None, :].expand(b, horizon, -1)], dim=-1)
+        tokens = self.action_time_mlp_out(F.silu(self.action_time_mlp_in(mixed)))
+        return torch.cat([state_token, tokens], dim=1), None
+
     def embed_suffix(
         self,
         x_t: torch.Tensor,
@@ -133,25 +189,42 @@ class FlowDenoiser(nn.Module):
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
         """-> suffix tokens "b s d", suffix attention mask "b s s" bool, adaRMS conditioning "b d" (or None)."""
         b, horizon, _ = x_t.shape
-        dtype = self.action_in_proj.weight.dtype
-        tokens = self.action_in_proj(x_t.to(dtype))
-        if guide is not None:
-            tokens = guide(tokens)
-        time_emb = sincos_time_embedding(t, self.width).to(dtype)
-        if valid is None:
-            valid = torch.ones(b, horizon, dtype=torch.bool, device=x_t.device)
-        if self.adarms:
-            cond = F.silu(self.time_mlp_out(F.silu(self.time_mlp_in(time_emb))))
-            return tokens, valid[:, None, :].expand(b, horizon, horizon), cond
-        if state is None:
-            raise ValueError("this pi0-style model needs observation.state (a continuous state token)")
-        mixed = torch.cat([tokens, time_emb[:, None, :].expand(b, horizon, -1)], dim=-1)
-        tokens = self.action_time_mlp_out(F.silu(self.action_time_mlp_in(mixed)))
-        tokens = torch.cat([self.state_proj(state.to(dtype))[:, None, :], tokens], dim=1)
-        keys_valid = torch.cat([valid.new_ones(b, 1), valid], dim=1)
-        suffix_mask = keys_valid[:, None, :].expand(b, horizon + 1, horizon + 1).clone()
-        suffix_mask[:, 0, 1:] = False  # the state token sees only the prefix and itself
-        return tokens, suffix_mask, None
+        tokens, cond = self._tokens(x_t, t, guide, self._state_token(state))
+        return tokens, self._suffix_mask(b, horizon, valid, x_t.device), cond
+
+    def trajectory(
+        self,
+        cache: PrefixCache,
+        horizon: int,
+        *,
+        valid: torch.Tensor | None = None,
+        state: torch.Tensor | None = None,
+    ) -> Trajectory:
+        b = cache.mask.shape[0]
+        suffix_mask = self._suffix_mask(b, horizon, valid, cache.mask.device)
+        positions = cache.next_position[:, None] + torch.arange(suffix_mask.shape[1], device=cache.mask.device)[None]
+        mask, rope = self.expert.attention_inputs(cache, positions, suffix_mask)
+        return Trajectory(cache, mask, rope, self._state_token(state))
+
+    def step(self, x_t: torch.Tensor, t: torch.Tensor, traj: Trajectory, guide: Guide | None = None) -> torch.Tensor:
+        """One velocity evaluation on a prepared trajectory: x_t "b t a", t "b" -> "b t a"."""
+        tokens, cond = self._tokens(x_t, t, guide, traj.state_token)
+        out = self.expert.run(tokens, traj.cache, traj.mask, traj.rope, cond)
+        return self.action_out_proj(out[:, -x_t.shape[1] :]).float()
+
+    def velocity_field(
+        self,
+        cache: PrefixCache,
+        horizon: int,
+        *,
+        valid: torch.Tensor | None = None,
+        state: torch.Tensor | None = None,
+        guide: Guide | None = None,
+    ) -> Callable[[torch.Tensor, torch.Tensor], torch.Tensor]:
+        """(x_t, t) -> velocity for chunks of `horizon` steps, with everything that does not change between Euler
+        steps computed here, once."""
+        return functools.partial(self.step, traj=self.trajectory(cache, horizon, valid=valid, state=state),
+                                 guide=guide)  # fmt: skip
 
     def forward(
         self,
@@ -164,7 +237,4 @@ class FlowDenoiser(nn.Module):
         guide: Guide | None = None,
     ) -> torch.Tensor:
         """valid "b t" masks padded steps out of every attention (None = all valid); guide is AGP's hook."""
-        tokens, suffix_mask, cond = self.embed_suffix(x_t, t, valid=valid, state=state, guide=guide)
-        positions = cache.next_position[:, None] + torch.arange(tokens.shape[1], device=x_t.device)[None, :]
-        out = self.expert(tokens, cache, positions, suffix_mask, cond)
-        return self.action_out_proj(out[:, -x_t.shape[1] :]).float()
+        return self.step(x_t, t, self.trajectory(cache, x_t.shape[1], valid=valid, state=state), guide)

@@ -28,6 +28,7 @@ def velocity_target(actions: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
     return noise - actions
 
 
+@torch.compiler.assume_constant_result  # a pure function of an int: a compiled sample_actions takes its floats
 def euler_times(num_steps: int) -> list[tuple[float, float]]:
     """(t, dt) for each Euler step from t=1 down to t=0.
 

@@ -2,8 +2,9 @@
 
 Each successful episode is first saved as its own .npz under OUT.parts/ (written to a temporary name, then
 renamed), so an interrupted collection resumes where it stopped; the LeRobot dataset is assembled from the
-parts at the end. Episode k of a task uses configuration k of the training split, so the data are a pure
-function of (tasks, episodes).
+parts at the end, in the layout the `lerobot` library writes (its tools can read, extend, edit and merge it).
+Episode k of a task uses configuration k of the training split, so the data are a pure function of (tasks,
+episodes).
 """
 
 from __future__ import annotations
@@ -120,13 +121,15 @@ def collect(cfg: CollectConfig, progress: bool = True) -> Path:
     if short:
         raise RuntimeError(f"the scripted expert succeeded too rarely: {short} of {cfg.episodes} episodes")
     env = registry.make_env(cfg.sim, cfg.tasks[0], "train", cfg.cameras, cfg.image_size, render=False)
-    writer = LeRobotWriter(out, fps=env.fps, features=env.features(), robot_type=registry.defaults(cfg.sim).robot_type)
+    fps, features = env.fps, env.features()
     env.close()
-    for task in cfg.tasks:
-        prompt = registry.instruction(cfg.sim, task)  # LIBERO builds its suite for this: once per task
-        for episode in sorted(done[task])[: cfg.episodes]:
-            with np.load(_part_path(parts, task, episode), allow_pickle=False) as data:
-                writer.add_episode({k: data[k] for k in data.files}, task=prompt)
-    writer.finalize()
+    # Episode by episode (one in memory at a time); an error leaves no dataset at `out`, the parts stay for a rerun.
+    with LeRobotWriter(out, fps=fps, features=features, robot_type=registry.defaults(cfg.sim).robot_type) as writer:
+        for task in cfg.tasks:
+            prompt = registry.instruction(cfg.sim, task)  # LIBERO builds its suite for this: once per task
+            for episode in sorted(done[task])[: cfg.episodes]:
+                with np.load(_part_path(parts, task, episode), allow_pickle=False) as data:
+                    writer.add_episode({k: data[k] for k in data.files}, task=prompt)
+        writer.finalize()
     shutil.rmtree(parts)
     return out

@@ -74,6 +74,10 @@ class TrainConfig:
     device: str = "auto"
     gradient_checkpointing: bool = False  # recompute layer activations in backward: less memory, ~30% slower
     fsdp: bool = False  # FSDP2 sharding under torchrun (the paper-size model); DDP otherwise
+    # torch.compile of the prefix / SigLIP layers, the denoisers (per expert layer under FSDP2) and the IAR
+    # (acot.models.compile); checkpoints are the same files as without it.
+    compile: bool = False
+    compile_backend: str = "inductor"  # "aot_eager" traces the same graphs without generating code (tests)
     tensorboard: bool = True  # event files under OUT_DIR/tensorboard
     wandb: bool = False  # Weights & Biases in offline mode (needs `pip install wandb`)
     # Pretrained start: a HF PaliGemma folder, a pi0.5 checkpoint (openpi PyTorch or LeRobot pi05 safetensors)
@@ -213,6 +217,10 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
             print(report.summary())
     if cfg.gradient_checkpointing:
         enable_gradient_checkpointing(policy)
+    if cfg.compile:  # after checkpointing (traced inside each region), before DDP / FSDP2 wrap the policy
+        from acot.models.compile import compile_for_training
+
+        compile_for_training(policy, per_layer=cfg.fsdp, backend=cfg.compile_backend)
     layout = (Sharded(policy, device, world, mixed_bf16=device.type == "cuda") if cfg.fsdp
               else Replicated(policy, device, world))  # fmt: skip
     params = [p for p in policy.parameters() if p.requires_grad]

@@ -1,0 +1,188 @@
+"""`ACoTPolicy`: this project's model (acot.models.ACoTPolicy, as `self.model`) behind LeRobot's policy interface.
+
+    forward(batch)              -> (loss, {"loss_head", "loss_ref"})            lerobot-train
+    predict_action_chunk(batch) -> "b chunk_size a" normalized actions         (the postprocessor un-normalizes)
+    select_action(batch)        -> "b a": the next action of LeRobot's action queue, refilled with the first
+                                   n_action_steps of a new chunk whenever it runs empty (lerobot-eval)
+    last_coarse_actions         -> "b t_ref a": the EAR's reference of the latest chunk (None without EAR),
+                                   normalized as the actions are, so `postprocessor(policy.last_coarse_actions)`
+                                   shows it in the dataset's action space
+
+Batches arrive from LeRobot's preprocessor: camera images "b c h w" in [0, 1] (or uint8), the state and actions
+already normalized by its NormalizerProcessorStep with the dataset statistics, and the task strings. From there
+each sample is prepared as acot's InputTransform prepares a frame (the same functions): images back to uint8,
+resized with padding to the model's size, scaled to [-1, 1] and, in training, augmented as openpi does; the prompt
+cleaned and tokenized with the discretized normalized state for pi0.5-style models. The head chunk and the EAR
+reference are both cut from the one window of future actions LeRobot loads (`action_delta_indices`).
+"""
+
+from __future__ import annotations
+
+from collections import deque
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from lerobot.policies import PreTrainedPolicy
+from lerobot.utils.constants import ACTION, OBS_STATE
+from torch import Tensor
+
+from acot.data.pipeline import make_tokenizer, pad_to
+from acot.data.transforms import augment, image_to_model, resize_with_pad, tokenize
+from acot.models import ACoTPolicy as ACoTModel
+from acot.types import ActionTargets, Observation
+
+from .configuration_acot import ACoTConfig
+
+
+class ACoTPolicy(PreTrainedPolicy):
+    config_class = ACoTConfig
+    name = "acot"
+
+    def __init__(self, config: ACoTConfig, dataset_stats: dict | None = None, **kwargs):
+        """dataset_stats / dataset_meta (passed by LeRobot's make_policy) are not used: the processors normalize."""
+        super().__init__(config)
+        config.validate_features()
+        # The resolved camera map is written into the config, so the saved config.json names it explicitly.
+        config.cameras = config.camera_map()
+        self.config = config
+        self.model_cfg = config.model_config()
+        self.model = ACoTModel(self.model_cfg)
+        if config.freeze_vision:
+            self.model.backbone.paligemma.vision_tower.requires_grad_(False)
+        self.tokenizer = make_tokenizer(config.tokenizer)
+        self.action_dim = config.action_feature.shape[-1]
+        self.last_coarse_actions: Tensor | None = None
+        self.reset()
+
+    @classmethod
+    def _load_as_safetensor(cls, model, model_file: str, map_location: str, strict: bool):
+        # LeRobot loads non-strictly by default (a missing tensor would stay random); acot checkpoints never do.
+        return super()._load_as_safetensor(model, model_file, map_location, strict=True)
+
+    def reset(self) -> None:
+        self._action_queue: deque[Tensor] = deque(maxlen=self.config.n_action_steps)
+
+    def get_optim_params(self) -> list[dict]:
+        """As `acot train`: weight decay on matrices only; frozen parameters (the LLM of ACoT models) left out."""
+        params = [p for p in self.parameters() if p.requires_grad]
+        return [{"params": [p for p in params if p.ndim >= 2]},
+                {"params": [p for p in params if p.ndim < 2], "weight_decay": 0.0}]  # fmt: skip
+
+    # ------------------------------------------------------------------------------------------------ inputs
+    def _image(self, x: Tensor, camera: str, generator: torch.Generator | None) -> Tensor:
+        """One "c h w" camera image (float in [0, 1] or uint8) -> "c s s" in [-1, 1], as InputTransform does."""
+        if x.ndim != 3 or x.shape[0] != 3:
+            key = self.config.cameras[camera]
+            raise ValueError(f"camera {key!r}: expected a (3, h, w) image, got {tuple(x.shape)}")
+        u8 = x if x.dtype == torch.uint8 else (x.float() * 255).round().clamp(0, 255).to(torch.uint8)
+        img = image_to_model(resize_with_pad(u8.permute(1, 2, 0).cpu().numpy(), self.model_cfg.vision.image_size))
+        return img if generator is None else augment(img, generator, camera, self.config.augment_style)
+
+    def _tasks(self, batch: dict, b: int) -> list[str]:
+        tasks = batch.get("task")
+        if tasks is None:
+            raise KeyError("the batch has no 'task' (the instruction each sample's prompt is built from)")
+        tasks = [tasks] * b if isinstance(tasks, str) else list(tasks)
+        if len(tasks) != b or not all(isinstance(t, str) for t in tasks):
+            raise ValueError(f"'task' must be {b} strings, got {tasks!r}")
+        return tasks
+
+    def observation(self, batch: dict, train: bool = False) -> Observation:
+        """A LeRobot batch (after the preprocessor) -> the model's Observation; augmented when `train`."""
+        m, cams = self.model_cfg, self.config.cameras
+        missing = [k for k in [*cams.values(), *([OBS_STATE] if self.config.use_state else [])] if k not in batch]
+        if missing:
+            raise KeyError(f"the batch lacks {missing} (the policy reads {sorted(cams.values())} and the state)")
+        b = batch[next(iter(cams.values()))].shape[0]
+        device = next(self.parameters()).device
+        augmenting = train and self.config.augment
+        images, masks = {}, {}
+        for camera in m.image_keys:
+            if camera in cams:
+                gens = [None] * b
+                if augmenting:  # per-sample seeds from the global RNG, as ACoTDataset draws them
+                    gens = [torch.Generator().manual_seed(int(torch.randint(0, 2**31, ()))) for _ in range(b)]
+                x = batch[cams[camera]]
+                images[camera] = torch.stack([self._image(x[i], camera, gens[i]) for i in range(b)])
+                masks[camera] = torch.ones(b, dtype=torch.bool)
+            else:  # a model camera the robot lacks: black and masked out (openpi's convention)
+                size = m.vision.image_size
+                images[camera] = torch.full((b, 3, size, size), -1.0)
+                masks[camera] = torch.zeros(b, dtype=torch.bool)
+        states = [None] * b
+        if self.config.use_state:
+            raw = batch[OBS_STATE]
+            if raw.ndim != 2 or raw.shape[0] != b:
+                raise ValueError(f"{OBS_STATE!r} must be 'b d', got {tuple(raw.shape)}")
+            states = list(raw.detach().double().cpu().numpy())
+        tokens, token_masks = [], []
+        for task, state in zip(self._tasks(batch, b), states, strict=True):
+            ids, mask = tokenize(self.tokenizer, task, state if m.discrete_state else None, m.max_token_len,
+                                 m.llm.vocab_size, self.config.prompt_style)  # fmt: skip
+            tokens.append(torch.from_numpy(ids))
+            token_masks.append(torch.from_numpy(mask))
+        state = torch.stack([torch.from_numpy(pad_to(np.zeros(1) if s is None else s, m.state_dim)) for s in states])
+        obs = Observation(images, masks, torch.stack(tokens), torch.stack(token_masks), state)
+        return obs.to(device)
+
+    def targets(self, batch: dict) -> ActionTargets:
+        """The head chunk (H steps every s frames) and the EAR reference (H_ref every s_ref) from the batch's one
+        window of normalized future actions "b span a", zero-padded to the model's action dim."""
+        m = self.model_cfg
+        actions = batch[ACTION]
+        span = self.config.action_span
+        if actions.ndim != 3 or actions.shape[1] < span:
+            raise ValueError(f"{ACTION!r} must be 'b t a' with t >= {span} (action_delta_indices), "
+                             f"got {tuple(actions.shape)}")  # fmt: skip
+        pad = batch.get(f"{ACTION}_is_pad")
+        if pad is None:
+            pad = torch.zeros(actions.shape[:2], dtype=torch.bool, device=actions.device)
+
+        def cut(horizon: int, shift: int) -> tuple[Tensor, Tensor]:
+            steps = slice(0, (horizon - 1) * shift + 1, shift)
+            chunk = actions[:, steps].float()
+            # "repeat": LeRobot's repeated last frames are targets (the official code); "mask": they are not.
+            valid = torch.ones_like(pad[:, steps]) if self.config.pad_steps == "repeat" else ~pad[:, steps]
+            return F.pad(chunk, (0, m.action_dim - chunk.shape[-1])), valid
+
+        head, head_valid = cut(m.head.horizon, m.head.shift)
+        ref, ref_valid = cut(m.reference.horizon, m.reference.shift)
+        return ActionTargets(head, head_valid, ref, ref_valid, dim_mask=None)
+
+    # ------------------------------------------------------------------------------------------------ training
+    def forward(self, batch: dict[str, Tensor], reduction: str = "mean") -> tuple[Tensor, dict]:
+        if reduction != "mean":
+            raise ValueError(f"the acot policy's loss is a batch mean; reduction={reduction!r} is not supported")
+        out = self.model.compute_loss(self.observation(batch, train=self.training), self.targets(batch))
+        return out["loss"], {"loss_head": out["loss_head"].item(), "loss_ref": out["loss_ref"].item()}
+
+    # ------------------------------------------------------------------------------------------------ inference
+    @torch.no_grad()
+    def predict_action_chunk(
+        self, batch: dict[str, Tensor], noise: Tensor | None = None, ref_noise: Tensor | None = None, **kwargs
+    ) -> Tensor:
+        """-> "b chunk_size a" normalized actions. noise "b H a_model" / ref_noise "b H_ref a_model": the flow
+        starts (as CheckpointPolicy draws them: head first, then reference); sampled when None."""
+        self.eval()
+        obs = self.observation(batch)
+        device = obs.tokens.device
+        out = self.model.sample_actions(
+            obs,
+            noise=None if noise is None else noise.to(device),
+            ref_noise=None if ref_noise is None else ref_noise.to(device),
+            num_steps=self.config.num_steps or None,
+            ref_num_steps=self.config.ref_num_steps or None,
+        )
+        coarse = out.get("coarse_actions")
+        self.last_coarse_actions = None if coarse is None else coarse[..., : self.action_dim]
+        return out["actions"][..., : self.action_dim]
+
+    @torch.no_grad()
+    def select_action(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
+        """The next action "b a"; a new chunk is predicted when the queue of n_action_steps runs empty."""
+        self.eval()
+        if not self._action_queue:
+            chunk = self.predict_action_chunk(batch, **kwargs)[:, : self.config.n_action_steps]
+            self._action_queue.extend(chunk.transpose(0, 1))  # the queue holds "b a" per step
+        return self._action_queue.popleft()

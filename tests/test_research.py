@@ -1,0 +1,169 @@
+"""The issue-16 drivers, shortened: the pretrained base (collection of held-out-free tasks -> tiny pi05 -> a checkpoint
+that initializes ACoT exactly as a real pi0.5 does) and the fine-tuning grid (cells, resumption, paired report)."""
+
+import dataclasses
+import json
+from pathlib import Path
+
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from acot.config import make_config
+from acot.experiments import Budget
+from acot.models import ACoTPolicy
+from acot.models.weights import load_pretrained
+from acot.research import (
+    HELD_OUT,
+    GridConfig,
+    PretrainConfig,
+    grid,
+    grid_cell,
+    pretrain,
+    pretrain_tasks,
+    resolve_base,
+)
+from acot.sim import metaworld as mw
+
+TINY = Budget(steps=2, batch_size=4, warmup_steps=1, eval_episodes=2, max_steps=8, workers=1, videos=0)
+
+
+@pytest.fixture(scope="module")
+def base(tmp_path_factory):
+    torch.set_num_threads(1)
+    out = tmp_path_factory.mktemp("base")
+    cfg = PretrainConfig(out=str(out), tasks=("handle-press-v3", "reach-wall-v3"), demos=1, steps=2, batch_size=4,
+                         warmup_steps=1, workers=0)  # fmt: skip
+    return out, pretrain(cfg, progress=False)
+
+
+def test_pretraining_tasks_exclude_every_evaluation_task():
+    tasks = pretrain_tasks()
+    assert len(tasks) == 40 and not set(tasks) & set(HELD_OUT)
+    assert set(mw.DEFAULT_TASKS) <= set(HELD_OUT) and set(mw.MT10) <= set(HELD_OUT)
+    with pytest.raises(ValueError, match=r"\['reach-v3'\] are evaluation tasks"):
+        PretrainConfig(tasks=("reach-wall-v3", "reach-v3"))
+
+
+def test_base_is_an_ordinary_checkpoint_with_a_measured_budget(base):
+    out, timing = base
+    ckpt = resolve_base(out)
+    assert ckpt == out / "train" / "step_000002" and resolve_base(ckpt) == ckpt
+    saved = json.loads((out / "budget.json").read_text())
+    assert saved["frames"] > 0 and saved["collect_s"] > 0 and saved["train_s"] > 0 and saved["steps"] == 2
+    assert saved["tasks"] == ["handle-press-v3", "reach-wall-v3"] and saved["collect_frames_per_s"] > 0
+    assert json.loads((ckpt / "config.json").read_text())["train"]["model"] == "pi05"
+    # A rerun reads the finished stages back (nothing is recollected or retrained).
+    again = pretrain(PretrainConfig(out=str(out), tasks=tuple(saved["tasks"]), demos=1, steps=2, batch_size=4,
+                                    warmup_steps=1, workers=0), progress=False)  # fmt: skip
+    assert again["collect_s"] == saved["collect_s"] and again["train_s"] == saved["train_s"]
+    with pytest.raises(FileNotFoundError, match="run `acot pretrain"):
+        resolve_base(out / "nothing")
+
+
+def test_acot_from_the_base_starts_both_experts_from_its_action_expert(base):
+    """As from a real pi0.5: the EAR and the head get the base's action expert (its EMA weights), the VLM the base's
+    VLM, IAR and AGP start fresh."""
+    out, _ = base
+    ckpt = resolve_base(out)
+    source = load_file(str(ckpt / "ema.safetensors"))
+    acot = ACoTPolicy(make_config("acot", "tiny"))
+    report = load_pretrained(acot, ckpt)
+    own = acot.state_dict()
+    head = {k: v for k, v in source.items() if k.startswith("head.")}
+    assert head and all(k.startswith(("backbone.", "head.")) for k in source)
+    for name, tensor in head.items():
+        torch.testing.assert_close(own[name], tensor, rtol=0, atol=0)
+        torch.testing.assert_close(own["ear.denoiser." + name.removeprefix("head.")], tensor, rtol=0, atol=0)
+    for name, tensor in source.items():
+        torch.testing.assert_close(own[name], tensor, rtol=0, atol=0)
+    ear = [k for k in own if k.startswith("ear.")]
+    assert sorted(report.copied) == sorted(ear) and len(ear) == len(head)
+    assert report.initialized and all(k.startswith(("iar.", "agp.")) for k in report.initialized)
+    assert not report.missing and not report.mismatched and not report.unexpected
+    assert "copied into the EAR" in (out / "acot_init_report.txt").read_text()
+
+
+def test_grid_cells_share_equal_trainings():
+    cfg = GridConfig(models=("pi05", "acot", "acot_ref_noise"), ref_noise_std=(0.5, 0.25))
+    names = {grid_cell(cfg, m, i, r, 0, "B").folder for m, i, r in cfg.rows()}
+    # pi0.5's official recipe trains the LLM: official and trainable are one cell per start.
+    pi05 = {n for n in names if n.startswith("pi05")}
+    assert pi05 == {"pi05-scratch-llm_trained_seed0", "pi05-base-llm_trained_seed0"}
+    assert "acot-base-llm_frozen_seed0" in names and "acot-base-llm_trained_seed0" in names
+    assert "acot_ref_noise-scratch-llm_frozen-noise_0.5_0.25_seed0" in names
+    assert len(names) == 2 + 4 + 4
+    cell = grid_cell(cfg, "acot", "base", "official", 1, "B")
+    assert (cell.init_from, cell.freeze_llm, cell.ref_noise_std) == ("B", True, ())
+    assert grid_cell(cfg, "acot", "scratch", "trainable", 1, "B").init_from == ""
+    with pytest.raises(ValueError, match="baseline 'pi0' must be one of"):
+        GridConfig(baseline="pi0")
+    with pytest.raises(ValueError, match="recipes"):
+        GridConfig(recipes=("frozen",))
+
+
+def test_grid_trains_evaluates_pairs_and_resumes(base, tmp_path, monkeypatch):
+    out, _ = base
+    cfg = GridConfig(out=str(tmp_path / "grid"), models=("pi05", "acot"), inits=("scratch", "base"),
+                     recipes=("official",), seeds=(0,), base=str(out), tasks=("reach-v3",), demos=1, budget=TINY,
+                     heldout_demos=1, heldout_frames=4, resamples=200)  # fmt: skip
+    result = grid(cfg, progress=False)
+    cells = tmp_path / "grid" / "cells"
+    assert sorted(p.name for p in cells.iterdir()) == [
+        "acot-base-llm_frozen_seed0",
+        "acot-scratch-llm_frozen_seed0",
+        "pi05-base-llm_trained_seed0",
+        "pi05-scratch-llm_trained_seed0",
+    ]
+    # The base cells started from the base: the ACoT EAR copied from its action expert.
+    init = json.loads((cells / "acot-base-llm_frozen_seed0" / "train" / "init_report.json").read_text())
+    assert init["copied"] and not (cells / "acot-scratch-llm_frozen_seed0" / "train" / "init_report.json").exists()
+    frozen = json.loads((cells / "acot-base-llm_frozen_seed0" / "train" / "step_000002" / "config.json").read_text())
+    assert frozen["model"]["freeze_llm"] is True
+    # Every model was evaluated on the same episode configurations.
+    for cell in cells.iterdir():
+        episodes = json.loads((cell / "eval" / "results.json").read_text())["episodes"]
+        assert [(e["task"], e["episode"]) for e in episodes] == [("reach-v3", 0), ("reach-v3", 1)]
+    table = result["table"]
+    rows = {(r["model"], r["init"]): r for r in result["numbers"]["rows"]}
+    assert set(rows) == {("pi05", "scratch"), ("acot", "scratch"), ("pi05", "base"), ("acot", "base")}
+    assert "vs_baseline" in rows[("acot", "base")] and "vs_baseline" not in rows[("pi05", "base")]
+    assert "the base's effect" in table and "held-out action errors" in table
+    assert (tmp_path / "grid" / "finetune.md").read_text().endswith(table)
+    errors = json.loads((cells / "acot-base-llm_frozen_seed0" / "action_errors.json").read_text())["errors"]
+    # The EAR's error per action dim (the noise scale of acot_ref_noise) averages back to its overall error.
+    assert len(errors["reference_rms"]) == 4
+    assert sum(x * x for x in errors["reference_rms"]) / 4 == pytest.approx(errors["reference"], rel=1e-6)
+    # A rerun reads every cell back: nothing trains or evaluates again.
+    import acot.research as research
+    import acot.sim.collect
+    import acot.training.train
+
+    monkeypatch.setattr(acot.training.train, "train", lambda *a, **k: pytest.fail("trained a finished cell"))
+    monkeypatch.setattr(research, "evaluate", lambda *a, **k: pytest.fail("evaluated a finished cell"))
+    monkeypatch.setattr(acot.sim.collect, "collect", lambda *a, **k: pytest.fail("collected again"))
+    assert grid(cfg, progress=False)["table"] == table
+    # Results of other episode configurations are never compared.
+    with pytest.raises(ValueError, match=r"evaluated with other \['episodes'\]"):
+        grid(dataclasses.replace(cfg, budget=dataclasses.replace(TINY, eval_episodes=3)), progress=False)
+    assert research.grid(dataclasses.replace(cfg, plan=True), progress=False)["cells"]
+
+
+def test_grid_command_line(tmp_path, capsys):
+    from acot.cli import main
+
+    main(["grid", "reference", "--out", str(tmp_path), "--inits", "scratch", "--seeds", "0", "--plan"])
+    printed = capsys.readouterr().out
+    assert "acot_ref_sample-scratch-llm_frozen_seed0" in printed and "4 cells; to train 4, to evaluate 4" in printed
+    assert not Path(tmp_path, "cells").exists()
+
+
+def test_a_measured_noise_scale_reaches_the_noisy_truth_model_only():
+    from acot.experiments import tiny_preset
+
+    measured = dataclasses.replace(tiny_preset((0.5, 0.25)), model="acot_ref_noise")
+    assert measured.model_config().head_reference.noise_std == (0.5, 0.25)
+    preset = dataclasses.replace(tiny_preset(), model="acot_ref_noise").model_config().head_reference
+    assert preset == make_config("acot_ref_noise").head_reference
+    teacher = dataclasses.replace(tiny_preset((0.5,)), model="acot").model_config()
+    assert teacher.head_reference.mode == "teacher" and teacher.head_reference.noise_std == ()
