@@ -70,7 +70,8 @@ def test_no_graph_breaks_in_the_hot_loop(preset):
         x, t = noise, torch.ones(1)
         guide = policy._guide(*((policy.ear.embed(ref_noise), None) if policy.ear else (None, None)),  # noqa: SLF001
                               policy.implicit_guidance(cache), None) if policy.agp else None  # fmt: skip
-        step = torch._dynamo.explain(policy.head.forward)(x, t, cache, guide=guide, state=obs.state)
+        traj = policy.head.trajectory(cache, cfg.head.horizon, state=obs.state)
+        step = torch._dynamo.explain(policy.head.step)(x, t, traj, guide)
         assert step.graph_break_count == 0, step.break_reasons
         layer = policy.backbone.language_model.layers[0]
         h, mask = policy.backbone.embed(obs)

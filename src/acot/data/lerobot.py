@@ -376,6 +376,20 @@ def _probe_video(path: Path, what: str) -> tuple[int, int, int]:
         raise DatasetError(f"{path}: cannot open video ({exc}; {what})") from None
 
 
+_REFORMAT_THREADS = True  # PyAV >= 16 takes `threads`; LeRobot 0.6.1 pins PyAV < 16, which does not
+
+
+def _to_rgb(reformatter, frame) -> np.ndarray:
+    """One decoded frame -> "h w 3" uint8, single-threaded conversion where this PyAV allows it."""
+    global _REFORMAT_THREADS
+    if _REFORMAT_THREADS:
+        try:
+            return reformatter.reformat(frame, format="rgb24", threads=1).to_ndarray()
+        except TypeError:
+            _REFORMAT_THREADS = False
+    return reformatter.reformat(frame, format="rgb24").to_ndarray()
+
+
 class _VideoDecoder:
     """One open video file: seek to the keyframe at or before a time, decode forward to it.
 
@@ -461,7 +475,7 @@ class _VideoDecoder:
             if ft > t + tol:
                 self._frames = self._time = None
                 raise DatasetError(f"{self.path}: no frame at {t:.4f} s (the next one is at {ft:.4f} s)")
-            self._time, self._image = ft, self._rgb.reformat(frame, format="rgb24", threads=1).to_ndarray()
+            self._time, self._image = ft, _to_rgb(self._rgb, frame)
             return self._image
 
     def close(self) -> None:

@@ -5,9 +5,10 @@ shapes and its graph is reused by every layer, or every Euler step, of the same 
 
     prefix layer     each Gemma layer of the VLM prefix (the last one, K/V only, is a second graph)
     SigLIP layer     each encoder layer of the vision tower
-    denoising step   `FlowDenoiser.forward` of the EAR and of the head (suffix embedding, time conditioning, AGP as
+    denoising step   `FlowDenoiser.step` of the EAR and of the head (suffix embedding, time conditioning, AGP as
                      the head's guide, the expert stack, output projection): one graph per denoiser and batch
-                     size, called once per Euler step
+                     size, called once per Euler step (masks, RoPE tables and AGP's guidance keys/values are
+                     computed once per chunk, outside it); training compiles `forward`, which includes them
     IAR              the batched extractor over all layers
     expert layer     (training only) each layer of both experts, the unit that gradient checkpointing and FSDP2
                      wrap; whole denoisers when neither shards them
@@ -67,12 +68,12 @@ def denoisers(policy: ACoTPolicy) -> list[nn.Module]:
     return [policy.head] + ([] if policy.ear is None else [policy.ear.denoiser])
 
 
-def _wrap(modules: Iterable[nn.Module], **kw) -> int:
+def _wrap(modules: Iterable[nn.Module], method: str = "forward", **kw) -> int:
     n = 0
     for m in modules:
         if getattr(m, "_acot_compiled", False):
             raise RuntimeError(f"{type(m).__name__} is already compiled; compile a policy once")
-        m.forward = _compile(m.forward, **kw)
+        setattr(m, method, _compile(getattr(m, method), **kw))
         m._acot_compiled = True
         n += 1
     return n
@@ -114,9 +115,9 @@ def compile_for_inference(
         options = inductor_options(device)
     # Per bucket, the code objects shared by several regions hold 2 graphs each (the last prefix layer; the EAR and
     # the head denoiser); the limit leaves room for several policies in one process (benchmarks).
-    limit = 8 * len(buckets) + 8
-    _wrap([*prefix_regions(policy), *denoisers(policy), *([policy.iar] if policy.iar is not None else [])],
-          backend=backend, options=options, limit=limit)  # fmt: skip
+    kw = {"backend": backend, "options": options, "limit": 8 * len(buckets) + 8}
+    _wrap([*prefix_regions(policy), *([policy.iar] if policy.iar is not None else [])], **kw)
+    _wrap(denoisers(policy), "step", **kw)  # sampling calls `step` once per Euler step (FlowDenoiser.velocity_field)
     use_graphs = device.type == "cuda" if cuda_graphs is None else cuda_graphs
     if use_graphs and device.type != "cuda":
         raise ValueError(f"CUDA graphs need a CUDA device; the policy is on {device}")

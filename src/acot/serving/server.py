@@ -117,6 +117,7 @@ class LatencyLog:
 
 class PolicyServer:
     def __init__(self, policy, cfg: ServeConfig):
+        """policy: a CheckpointPolicy (its prepare / sample / finish split a request around the batched model)."""
         self.policy, self.cfg = policy, cfg
         self.frames = FrameChecker(policy, cfg.repack, cfg.max_prompt_chars)
         self.max_bytes = int(cfg.max_frame_mb * 2**20)
