@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: quickstart demo test test-slow test-compile test-libero test-compat lint bench install
+.PHONY: quickstart demo test test-slow test-compile test-libero test-lerobot test-compat lint bench install
 
 # constraints.txt pins this machine's versions (the local CPU torch wheel among them) inside pyproject's ranges.
 $(STAMP): pyproject.toml constraints.txt
@@ -34,6 +34,11 @@ test-compile: $(STAMP)
 test-libero: $(STAMP)
 	$(BIN)/pip install -q -e '.[dev,libero]' -c constraints.txt
 	$(BIN)/python -m pytest -q -m libero
+
+# LeRobot datasets both ways with the real lerobot[dataset] 0.6.1 (Python 3.12 side venv made on first use under
+# ~/.cache/acot/lerobot-venv by scripts/lerobot_dataset_interop.py; ~5 GB the first time, then ~2 minutes).
+test-lerobot: $(STAMP)
+	$(BIN)/python -m pytest -q -m lerobot
 
 # The default suite beside lerobot 0.6.1 (Python 3.12, torch 2.11, transformers 5.5; side venv made on first use
 # under ~/.cache/acot/compat-venv), then the LeRobot plugin tests (marker compat): lerobot-train --policy.type=acot.

@@ -127,6 +127,9 @@ def check_lerobot_read(ours: LeRobotDataset, source: dict, tasks: list[str], out
     assert results["original"]["task"] == tasks
     assert results["get_task_index"] == ours_tasks(ours)
     stats = json.loads((ours.root / "meta/stats.json").read_text())
+    assert set(results["stats"]) == set(ours.features)  # images and index columns too, as LeRobot writes its own
+    for cam in ours.camera_keys:
+        assert np.shape(results["stats"][cam]["mean"]) == (3, 1, 1)
     for key, st in stats.items():
         for s, v in st.items():
             np.testing.assert_allclose(results["stats"][key][s], v, rtol=1e-12, err_msg=f"{key}/{s}")

@@ -3,6 +3,7 @@ access (never the file), a bounded number of open files, and per-process decoder
 
 from __future__ import annotations
 
+import os
 import pickle
 from fractions import Fraction
 from pathlib import Path
@@ -94,23 +95,29 @@ def test_open_files_stay_bounded_and_each_episode_finds_its_file(tmp_path):
 
 
 class Frames(torch.utils.data.Dataset):
+    """Rows' frames, and whether the decoder that gave each was opened by the process that used it."""
+
     def __init__(self, ds: LeRobotDataset):
         self.ds = ds
 
     def __len__(self) -> int:
         return len(self.ds)
 
-    def __getitem__(self, row: int) -> torch.Tensor:
-        return torch.from_numpy(self.ds.image(CAM, row))
+    def __getitem__(self, row: int) -> tuple[torch.Tensor, bool]:
+        image = self.ds.image(CAM, row)
+        own = self.ds._videos.decoder(self.ds.episodes[0].video[CAM].path).pid == os.getpid()
+        return torch.from_numpy(image), own
 
 
 def test_dataloader_workers_decode_on_their_own(tmp_path):
     ds = write(tmp_path / "ds", lengths=(30, 30))
     want = np.stack([ds.image(CAM, i) for i in range(len(ds))])  # the parent has open decoders before forking
     assert len(ds._videos) == 1
-    loader = torch.utils.data.DataLoader(Frames(ds), batch_size=8, num_workers=2, shuffle=False)
-    got = torch.cat(list(loader)).numpy()
-    np.testing.assert_array_equal(got, want)
+    # A worker stuck on what it inherited (a converter's or decoder's threads) fails here instead of hanging.
+    loader = torch.utils.data.DataLoader(Frames(ds), batch_size=8, num_workers=2, shuffle=False, timeout=30)
+    batches = list(loader)
+    np.testing.assert_array_equal(torch.cat([b[0] for b in batches]).numpy(), want)
+    assert all(b[1].all() for b in batches)  # each worker decodes with decoders it opened, not the parent's
     # Pickled for a spawned worker: the decoders stay behind, the copy opens its own.
     copy = pickle.loads(pickle.dumps(ds))
     assert len(copy._videos) == 0

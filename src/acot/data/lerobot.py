@@ -236,8 +236,8 @@ class LeRobotDataset:
                 if name in images:
                     images[name].extend(table[name].chunks)
                     continue
-                feat = self.features.get(name)
-                if feat is None or feat.get("dtype") in ("string", "language", "video", "image"):
+                kind = (self.features.get(name) or {}).get("dtype", "string")  # columns info.json lacks: skipped
+                if name not in INDEX_COLUMNS and kind in ("string", "language", "video", "image"):
                     continue
                 arr = _numeric(table[name], path, name, np.int64 if name in INDEX_COLUMNS[1:] else np.float64)
                 columns.setdefault(name, []).append(arr)
@@ -400,7 +400,7 @@ class _VideoDecoder:
     def __init__(self, path: Path):
         import av
 
-        self.path = path
+        self.path, self.pid = path, os.getpid()
         try:
             self.container = av.open(str(path))
         except FileNotFoundError:
@@ -532,16 +532,16 @@ def _vector_stats(values: np.ndarray) -> dict[str, np.ndarray]:
     return out
 
 
-def image_sample(n: int, limit: int = 100) -> np.ndarray:
+def _image_sample(n: int, limit: int = 100) -> np.ndarray:
     """Frames of an n-frame episode that its image statistics use: all of them up to `limit`, else `limit`
-    evenly spaced ones."""
+    evenly spaced ones (LeRobot takes int(n^0.75) of longer episodes: the same frames up to 470)."""
     return np.unique(np.round(np.linspace(0, n - 1, min(n, limit))).astype(np.int64))
 
 
 def _image_stats(images: np.ndarray) -> dict[str, np.ndarray]:
     """Per-channel statistics of uint8 "n h w c" frames in [0, 1], shaped "c 1 1" as LeRobot stores them; count
     is the number of frames. Frames of 300 px or more are strided to about 150 px first (as LeRobot does)."""
-    sample = images[image_sample(len(images))]
+    sample = images[_image_sample(len(images))]
     step = max(sample.shape[1:3]) // 150 if max(sample.shape[1:3]) >= 300 else 1
     sample = sample[:, ::step, ::step]
     channels = sample.shape[-1]
@@ -688,14 +688,22 @@ def encode_video(path: Path, frames: np.ndarray, fps: int, encoding: dict = REPO
         video.close()
 
 
-def _video_info(height: int, width: int, fps: int) -> dict:
-    """features[camera]["info"] as LeRobot records it for its own videos (stream facts, then encoder settings)."""
-    options = DATASET_VIDEO["options"]
-    return {
-        "video.height": height, "video.width": width, "video.codec": "av1", "video.pix_fmt": "yuv420p",
-        "video.fps": fps, "video.channels": 3, "has_audio": False, "video.g": int(options["g"]),
-        "video.crf": int(options["crf"]), "video.preset": int(options["preset"]), "video.fast_decode": 0,
-        "video.video_backend": "pyav", "video.extra_options": {}, "is_depth_map": False,
+def _video_info(path: Path, encoding: dict) -> dict:
+    """features[camera]["info"] as LeRobot records it for its own videos: what the file's stream says, then the
+    encoder settings."""
+    import av
+
+    with av.open(str(path)) as container:
+        stream = container.streams.video[0]
+        info = {
+            "video.height": stream.height, "video.width": stream.width, "video.codec": stream.codec.canonical_name,
+            "video.pix_fmt": stream.pix_fmt, "video.fps": int(stream.base_rate), "video.channels": 3,
+            "has_audio": bool(container.streams.audio),
+        }  # fmt: skip
+    options = {k: int(v) for k, v in encoding["options"].items()}
+    return info | {
+        "video.g": options.get("g"), "video.crf": options.get("crf"), "video.preset": options.get("preset"),
+        "video.fast_decode": 0, "video.video_backend": "pyav", "video.extra_options": {}, "is_depth_map": False,
     }  # fmt: skip
 
 
@@ -746,8 +754,7 @@ class LeRobotWriter:
                                  f"features of {sorted(_ARROW_TYPES)} and [h, w, 3] cameras")  # fmt: skip
             ft["shape"] = shape
             ft.setdefault("names", None)
-            if ft["dtype"] == "video":
-                ft["info"] = _video_info(shape[0], shape[1], self.fps)
+            ft.pop("info", None)  # videos: recorded from the written file at finalize()
         self.features |= json.loads(json.dumps(INDEX_FEATURES))
         self._schema = _data_schema(self.features)
         self._tmp: Path | None = None
@@ -901,6 +908,9 @@ class LeRobotWriter:
                 data[0].close()
 
     def _write_meta(self, out: Path) -> None:
+        for cam in self._video_index:  # as LeRobot: from the camera's first file
+            first = out / VIDEO_PATH.format(video_key=cam, chunk_index=0, file_index=0)
+            self.features[cam]["info"] = _video_info(first, DATASET_VIDEO)
         path = out / EPISODES_PATH.format(chunk_index=0, file_index=0)
         path.parent.mkdir(parents=True, exist_ok=True)
         first = self._rows[0]
