@@ -197,7 +197,7 @@ class _null:
         return None
 
 
-def memory_section(presets, size, device, dtype, steps, only_fsdp: bool):
+def memory_section(presets, size, device, dtype, steps, only_fsdp: bool, settings: tuple[str, ...] = ()):
     world = int(os.environ.get("WORLD_SIZE", "1"))
     capacity = torch.cuda.get_device_properties(device).total_memory if device.type == "cuda" else None
     lines = ["| preset | setting | gradient checkpointing | measured peak | estimate | estimate / measured | s/step |",
@@ -205,8 +205,10 @@ def memory_section(presets, size, device, dtype, steps, only_fsdp: bool):
     throughput = {}
     for preset in presets:
         for name, setting in SETTINGS.items():
-            if only_fsdp != setting.fsdp:
+            if (only_fsdp and not setting.fsdp) or (settings and name not in settings):
                 continue
+            # The estimate of what runs here: on a CPU without autocast, in the dtype given.
+            setting = dataclasses.replace(setting, autocast=device.type == "cuda", dtype=dtype)
             est = estimate_memory(preset, setting, size)
             if not setting.train:
                 measured = measure_inference(preset, size, device, dtype)
@@ -251,7 +253,7 @@ def mfu_section(throughput: dict, size: str, peak: float | None) -> str:
         achieved = sps * flops / 1e12
         mfu = "-" if peak is None else f"{achieved / peak:.1%}"
         lines.append(f"| {preset} | {setting.description} | {'yes' if ckpt else 'no'} | {sps:.2f} | "
-                     f"{sps * tokens:.0f} | {flops / tokens / 1e9:.2f} | {achieved:.2f} | {mfu} |")  # fmt: skip
+                     f"{sps * tokens:.0f} | {flops / tokens / 1e9:.3g} | {achieved:.3g} | {mfu} |")  # fmt: skip
     return "\n".join(lines)
 
 
@@ -261,6 +263,7 @@ def main(
     dtype: Literal["float32", "bfloat16"] = "bfloat16",
     presets: tuple[str, ...] = ("pi05", "acot"),
     memory_presets: tuple[str, ...] = ("acot",),
+    memory_settings: tuple[str, ...] = (),
     runs: int = 10,
     warmup: int = 3,
     steps: int = 3,
@@ -268,7 +271,8 @@ def main(
     compile_backend: str = "inductor",
     peak_tflops_override: float = 0.0,
 ) -> None:
-    """--only picks sections (device sdpa latency memory mfu); --peak-tflops-override sets the MFU denominator."""
+    """--only picks sections (device sdpa latency memory mfu); --memory-settings some of `acot bench memory`'s;
+    --peak-tflops-override sets the MFU denominator."""
     dev = torch.device(device)
     if dev.type == "cuda" and int(os.environ.get("WORLD_SIZE", "1")) > 1:
         dev = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")))
@@ -288,8 +292,10 @@ def main(
         say(f"\n## latency ({size}, {dtype}, batch 1)\n" + latency_table(rows), flush=True)
     throughput = {}
     if "memory" in want or "mfu" in want:
-        only_fsdp = int(os.environ.get("WORLD_SIZE", "1")) > 1
-        table, throughput = memory_section(memory_presets, size, dev, getattr(torch, dtype), steps, only_fsdp)
+        only_fsdp = int(os.environ.get("WORLD_SIZE", "1")) > 1  # under torchrun: the FSDP2 setting alone
+        table, throughput = memory_section(
+            memory_presets, size, dev, getattr(torch, dtype), steps, only_fsdp, memory_settings
+        )
         if "memory" in want:
             say(f"\n## memory ({size}, per GPU)\n" + table, flush=True)
     if "mfu" in want and throughput:

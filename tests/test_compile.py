@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 
+import numpy as np
 import pytest
 import torch
 import torch._dynamo
@@ -24,6 +25,7 @@ from acot.models.compile import (
     compile_for_inference,
     compile_for_training,
     serving_buckets,
+    warm_up,
 )
 
 TOL = {"atol": 1e-5, "rtol": 1e-5}  # compiled vs eager, fp32 (the golden tests' tolerance)
@@ -57,10 +59,10 @@ def _fresh_dynamo():
 
 
 # ------------------------------------------------------------------------------------------------ graph breaks
-@pytest.mark.parametrize("preset", ["acot", "pi0"])
-def test_no_graph_breaks_in_the_hot_loop(preset):
-    """The whole sample_actions (prefix, IAR, EAR loop, head loop) is one graph; so are the regions compiled."""
-    cfg = mini(preset)
+def test_no_graph_breaks_in_the_hot_loop():
+    """The whole sample_actions (prefix, IAR, EAR loop, head loop) is one graph; so are the regions compiled.
+    (Every region is also compiled with fullgraph=True, which fails on any break: the pi0 path in the tests below.)"""
+    cfg = mini("acot")
     policy = ACoTPolicy(cfg).eval()
     obs, noise, ref_noise = inputs(cfg, 1)
     whole = torch._dynamo.explain(policy.sample_actions)(obs, noise=noise, ref_noise=ref_noise)
@@ -133,9 +135,15 @@ def test_compiled_sampling_equals_eager_through_aot(preset):
     _check_inference(preset, "aot_eager")
 
 
-@pytest.mark.parametrize("per_layer", [False, True])
-def test_compiled_training_step_equals_eager_through_aot(per_layer):
-    _check_training("acot", "aot_eager", per_layer)
+def test_compiled_training_per_layer_equals_eager_through_aot():
+    """Loss and every gradient; expert layers one by one (the FSDP2 layout). Whole denoisers (the default): the
+    checkpoint test below compares two training runs' losses, and the `compile` tests compare gradients."""
+    _check_training("acot", "aot_eager", per_layer=True)
+
+
+@pytest.mark.compile
+def test_compiled_training_step_equals_eager_through_aot():
+    _check_training("acot", "aot_eager", per_layer=False)
 
 
 @pytest.mark.compile
@@ -191,6 +199,18 @@ def test_checkpoints_of_a_compiled_run_are_the_eager_format(tmp_path):
 
     load_weights(compiled, policy, "ema")  # loads into an eager policy
     torch.testing.assert_close(torch.tensor(runs["compiled"]["losses"]), torch.tensor(runs["eager"]["losses"]), **TOL)
+    # `acot eval / serve --compile`: the checkpoint's policy compiled for batches up to 4: the same replies.
+    from acot.data.dataset import ACoTDataset
+    from acot.models.compile import compile_checkpoint_policy
+    from acot.policy import CheckpointPolicy
+
+    plain = CheckpointPolicy(compiled, seed=3)
+    fast = compile_checkpoint_policy(CheckpointPolicy(compiled, seed=3), max_batch=4, backend="aot_eager", warm=False)
+    assert fast.model.sample_actions.buckets == (1, 2, 4)
+    ds = ACoTDataset(cfg.data, plain.cfg, plain.normalizer, train=False)
+    frames = [ds.frame(i) for i in (0, 5, 9)]
+    for want, got in zip(plain.infer_batch(frames), fast.infer_batch(frames), strict=True):
+        np.testing.assert_allclose(got["actions"], want["actions"], atol=1e-5, rtol=1e-5)
 
 
 # ------------------------------------------------------------------------------------------------ buckets
@@ -216,6 +236,10 @@ def test_buckets_pad_and_slice_without_changing_any_row():
     calls.clear()
     sampler(inputs(cfg, 3)[0])
     assert calls == [4]
+    calls.clear()
+    policy.sample_actions = sampler
+    warm_up(policy, obs)  # what `serve --compile` does before opening the port: every bucket once
+    assert calls == [1, 2, 4]
 
 
 def test_buckets_draw_noise_as_eager_sampling_does():

@@ -146,11 +146,12 @@ def collect(
     print(f"wrote {run_collect(cfg)}")
 
 
-def _eval_config(sim, tasks, episodes, replan, max_steps, workers, perturb, seed, videos, image_size):
+def _eval_config(sim, tasks, episodes, replan, max_steps, workers, perturb, seed, videos, image_size, compile=False):
     from acot.eval.rollout import EvalConfig
 
     return EvalConfig(tasks=tasks, episodes=episodes, replan=replan, max_steps=max_steps, workers=workers,
-                      perturb=perturb, seed=seed, videos=videos, image_size=image_size, sim=sim)  # fmt: skip
+                      perturb=perturb, seed=seed, videos=videos, image_size=image_size, sim=sim,
+                      compile=compile)  # fmt: skip
 
 
 def evaluate(
@@ -166,6 +167,7 @@ def evaluate(
     seed: int = 0,
     videos: int = 1,
     image_size: int = 0,
+    compile: bool = False,
 ) -> None:
     """Roll POLICY (a checkpoint folder, or ws://host:port of `acot serve`) out; prints success per task with
     95% CIs and writes OUT (default: POLICY/eval or runs/eval) with report.md, videos, plots.
@@ -173,11 +175,12 @@ def evaluate(
     the official initial states (--episodes 50 is the standard protocol). 0 for --max-steps / --image-size
     means the simulator's default (Meta-World 200 steps at 112 px; LIBERO the suite's limit at 224 px).
     --perturb DIM[:LEVEL] applies one robustness dimension (camera robot language light background noise
-    layout; level 1-3)."""
+    layout; level 1-3). --compile runs a checkpoint's model compiled (torch.compile, compiled once per worker
+    before its first episode)."""
     from acot.eval.report import success_table
     from acot.eval.rollout import evaluate as run_eval
 
-    cfg = _eval_config(sim, tasks, episodes, replan, max_steps, workers, perturb, seed, videos, image_size)
+    cfg = _eval_config(sim, tasks, episodes, replan, max_steps, workers, perturb, seed, videos, image_size, compile)
     folder = out or (f"{policy.rstrip('/')}/eval" if "://" not in policy else "runs/eval")
     result = run_eval(policy, cfg, folder)
     print(success_table(result["summary"]))
@@ -234,20 +237,28 @@ def serve(
     batch_wait_ms: float = 5.0,
     max_prompt_chars: int = 2000,
     log_every: int = 100,
+    compile: bool = False,
 ) -> None:
     """Serve CHECKPOINT over openpi's websocket + msgpack protocol (EMA weights, training's transforms).
     --repack IN_KEY FRAME_KEY ... renames client keys, e.g. openpi's LIBERO client against a policy trained on
     LeRobot-format LIBERO data: --repack observation/image observation.images.image
     observation/wrist_image observation.images.wrist_image observation/state observation.state.
     Requests that arrive while the model is busy run as one batch of up to --max-batch (1 = no batching),
-    waiting at most --batch-wait-ms for other connected clients; a log line every --log-every requests."""
+    waiting at most --batch-wait-ms for other connected clients; a log line every --log-every requests.
+    --compile compiles the model for fixed batch sizes (powers of two up to --max-batch; on CUDA one CUDA graph
+    each) before the server opens, so no request waits for compilation."""
     from acot.policy import CheckpointPolicy
     from acot.serving.server import ServeConfig, run_server
 
     cfg = ServeConfig(host=host, port=port, api_key=api_key, repack=repack or {}, max_frame_mb=max_frame_mb,
                       max_batch=max_batch, batch_wait_ms=batch_wait_ms, max_prompt_chars=max_prompt_chars,
                       log_every=log_every)  # fmt: skip
-    run_server(CheckpointPolicy(checkpoint, weights=weights, device=device), cfg)
+    policy = CheckpointPolicy(checkpoint, weights=weights, device=device)
+    if compile:
+        from acot.models.compile import compile_checkpoint_policy
+
+        compile_checkpoint_policy(policy, max_batch)
+    run_server(policy, cfg)
 
 
 def export(checkpoint: tyro.conf.Positional[str], out: tyro.conf.Positional[str],

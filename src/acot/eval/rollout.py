@@ -41,6 +41,7 @@ class EvalConfig:
     # torch threads of a policy run in the rollout process(es): with a software renderer alternating with the
     # policy, one thread is fastest (LIBERO, 2 busy cores: 127 ms per chunk vs 571 ms with 2 threads); 0 = leave
     policy_threads: int = 1
+    compile: bool = False  # a checkpoint's model compiled (acot.models.compile) in each process that runs it
 
     def __post_init__(self) -> None:
         if self.episodes <= 0 or self.replan <= 0 or self.max_steps < 0 or self.workers <= 0:
@@ -93,11 +94,11 @@ def run_episode(env, policy: Policy, episode: int, cfg: EvalConfig, record: bool
 _WORKER: dict = {}
 
 
-def _init_worker(policy_spec: str, threads: int) -> None:
+def _init_worker(policy_spec: str, threads: int, compile: bool = False) -> None:
     import torch
 
     torch.set_num_threads(threads or 1)  # one process per core already
-    _WORKER["policy"] = make_policy(policy_spec)
+    _WORKER["policy"] = make_policy(policy_spec, compile)
 
 
 def _worker_episode(job: tuple[EvalConfig, str, int, bool]) -> dict:
@@ -108,15 +109,21 @@ def _worker_episode(job: tuple[EvalConfig, str, int, bool]) -> dict:
     return run_episode(_WORKER[key], _WORKER["policy"], episode, cfg, record)
 
 
-def make_policy(spec: str) -> Policy:
-    """A checkpoint folder, or ws://host:port[?api_key=...] for a remote policy server."""
+def make_policy(spec: str, compile: bool = False) -> Policy:
+    """A checkpoint folder, or ws://host:port[?api_key=...] for a remote policy server (compile: the checkpoint's
+    model compiled here; a server compiles its own with `acot serve --compile`)."""
     if spec.startswith(("ws://", "wss://")):
         from acot.serving.client import PolicyClient
 
         return PolicyClient.from_url(spec)
     from acot.policy import CheckpointPolicy
 
-    return CheckpointPolicy(spec)
+    policy = CheckpointPolicy(spec)
+    if compile:
+        from acot.models.compile import compile_checkpoint_policy
+
+        compile_checkpoint_policy(policy)
+    return policy
 
 
 def evaluate(policy: Policy | str, cfg: EvalConfig, out_dir: str | Path | None = None, progress: bool = True) -> dict:
@@ -128,7 +135,7 @@ def evaluate(policy: Policy | str, cfg: EvalConfig, out_dir: str | Path | None =
     results = []
     bar = tqdm(total=len(jobs), desc="eval", disable=not progress, dynamic_ncols=True)
     if isinstance(policy, str) and cfg.workers > 1:
-        with mp.get_context("spawn").Pool(cfg.workers, _init_worker, (policy, cfg.policy_threads)) as pool:
+        with mp.get_context("spawn").Pool(cfg.workers, _init_worker, (policy, cfg.policy_threads, cfg.compile)) as pool:
             for r in pool.imap_unordered(_worker_episode, jobs):
                 results.append(r)
                 bar.update(1)
@@ -140,7 +147,7 @@ def evaluate(policy: Policy | str, cfg: EvalConfig, out_dir: str | Path | None =
             torch.set_num_threads(cfg.policy_threads)
         env = None
         try:
-            policy = make_policy(policy) if isinstance(policy, str) else policy
+            policy = make_policy(policy, cfg.compile) if isinstance(policy, str) else policy
             for _, task, episode, record in jobs:  # grouped by task: one simulator open at a time
                 if env is None or env.task != task:
                     if env is not None:

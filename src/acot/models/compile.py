@@ -47,7 +47,7 @@ def _compile(fn: Callable, *, backend: str, options: dict | None, limit: int) ->
     kw = {"options": options} if options and backend == "inductor" else {}
     if "recompile_limit" in inspect.signature(torch.compile).parameters:
         kw["recompile_limit"] = limit
-    else:  # torch < 2.13: one limit for the process
+    else:  # older torch: one limit for the whole process
         torch._dynamo.config.recompile_limit = max(torch._dynamo.config.recompile_limit, limit)
     return torch.compile(fn, fullgraph=True, dynamic=False, backend=backend, **kw)
 
@@ -108,7 +108,8 @@ def compile_for_inference(
 ) -> ACoTPolicy:
     """Compile the prefix layers, the SigLIP layers, the IAR and both denoising steps, and route
     `policy.sample_actions` through fixed batch buckets (CUDA: one CUDA graph per bucket; cuda_graphs=None means
-    "on CUDA devices"). The policy's weights should be loaded first. -> the same policy, for chaining."""
+    "on CUDA devices"). Weights may still be loaded in place (load_state_dict); new parameter tensors need a new
+    compile, since CUDA graphs read the old ones' memory. -> the same policy, for chaining."""
     buckets = check_buckets(buckets)
     device = next(policy.parameters()).device
     if options is None:
@@ -327,3 +328,18 @@ def warm_up(policy: ACoTPolicy, example: Observation, buckets: Iterable[int] | N
     sizes = getattr(sampler, "buckets", None) if buckets is None else tuple(buckets)
     for size in sizes or (1,):
         policy.sample_actions(pad_observation(slice_observation(example, slice(0, 1)), size))
+
+
+def compile_checkpoint_policy(policy, max_batch: int = 1, *, backend: str = "inductor", warm: bool = True):
+    """`acot eval / serve --compile`: compile a CheckpointPolicy's model for batches of 1..max_batch (buckets:
+    powers of two) and, with `warm`, compile every bucket now on a synthetic observation of the model's shapes, so
+    no request pays for it. -> the same policy."""
+    from acot.data.synthetic import random_observation
+
+    buckets = serving_buckets(max_batch)
+    compile_for_inference(policy.model, buckets, backend=backend)
+    if warm:
+        example = random_observation(policy.cfg, 1, torch.Generator().manual_seed(0)).to(policy.device)
+        with torch.inference_mode():
+            warm_up(policy.model, example)
+    return policy

@@ -84,6 +84,7 @@ class MemorySetting:
     freeze_llm: bool = False
     ema: bool = True  # train.py keeps an fp32 EMA of every weight
     autocast: bool = True  # fp32 weights under bf16 autocast (train.py on CUDA); False: fp32 throughout (CPU)
+    dtype: torch.dtype = torch.bfloat16  # inference weights and activations
     goal_gib: float | None = None  # the budget this setting must fit in
 
     @property
@@ -316,7 +317,7 @@ def estimate_memory(preset: str, setting: MemorySetting | str, size: str = "pape
     cfg = dataclasses.replace(make_config(preset, size), freeze_llm=s.freeze_llm)
     b = s.local_batch
     if not s.train:
-        policy = _meta_policy(cfg, torch.bfloat16, False)
+        policy = _meta_policy(cfg, s.dtype, False)
         live, _ = measure_step(policy, b, train=False)
         weights = _bytes([*policy.parameters(), *policy.buffers()])
         return MemoryEstimate(preset, s.name, weights, 0, 0, 0, 0, live.peak, live.peak, None, None, 0)
