@@ -328,7 +328,8 @@ def _base(size: SizeName) -> ModelConfig:
             image_keys=("base_0_rgb", "wrist_0_rgb"),
             action_dim=8,
             state_dim=8,
-            max_token_len=32,
+            # the pi0.5 prompt with the byte tokenizer: Meta-World's (4-dim state) is at most 83 tokens
+            max_token_len=96,
         )
     raise ValueError(f"unknown size {size!r}: choose 'paper' or 'tiny'")
 
@@ -362,7 +363,8 @@ def _pi05(s: SizeName) -> ModelConfig:
 
 
 def _pi0(s: SizeName) -> ModelConfig:
-    return _replace(_pi05(s), time_conditioning="concat", max_token_len=48 if s == "paper" else 24)
+    # tiny too: pi0 prompts the instruction alone, and the longest Meta-World one is 44 byte tokens
+    return _replace(_pi05(s), time_conditioning="concat", max_token_len=48)
 
 
 def _acot_ear(s: SizeName) -> ModelConfig:

@@ -107,3 +107,34 @@ def test_pi0_prompt_ends_with_the_newline_token(gemma_like):
     # Sensitivity: the task and its newline encoded together, or lower-cased, give other ids.
     assert ids != sp_encode(tok, "Pick up the Red cube\n", add_bos=True)
     assert ids != openpi_ids(tok, PROMPT.lower(), None)
+
+
+@pytest.mark.parametrize("preset", ["pi05", "acot", "pi0"])
+def test_tiny_prompt_holds_every_metaworld_instruction_and_its_state(preset):
+    """The tiny size's max_token_len must hold the whole prompt the offline byte tokenizer makes for every
+    Meta-World instruction (training and held-out paraphrases) with the hand state at its widest (3-digit bins):
+    a shorter one silently drops pi0.5's discretized state."""
+    from acot.data.transforms import ByteTokenizer, encode_prompt
+    from acot.sim.metaworld import INSTRUCTIONS
+
+    cfg = make_config(preset, "tiny")
+    state = np.full(4, 0.99) if cfg.discrete_state else None
+    longest = max(len(encode_prompt(ByteTokenizer(), text, state)) for texts in INSTRUCTIONS.values() for text in texts)
+    assert longest <= cfg.max_token_len
+
+
+def test_truncated_prompt_warns_once_and_keeps_the_start(monkeypatch):
+    from acot.data import transforms
+
+    monkeypatch.setattr(transforms, "_WARNED_TRUNCATION", False)
+    ids = list(range(1, 21))
+    with pytest.warns(UserWarning, match="20 tokens is cut to the model's max_token_len=8"):
+        out, mask = transforms.pad_tokens(ids, 8, 64)
+    assert out.tolist() == ids[:8] and mask.all()
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        transforms.pad_tokens(ids, 8, 64)  # once per process
+        out, mask = transforms.pad_tokens(ids[:5], 8, 64)
+    assert out.tolist() == [*ids[:5], 0, 0, 0] and mask.tolist() == [True] * 5 + [False] * 3

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import math
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
@@ -335,8 +336,19 @@ def encode_prompt(tokenizer, task: str, state: np.ndarray | None, style: PromptS
     return tokenizer.encode(text)
 
 
+_WARNED_TRUNCATION = False
+
+
 def pad_tokens(ids: list[int], max_len: int, vocab_size: int) -> tuple[np.ndarray, np.ndarray]:
-    """-> ids "l" (zero-padded / truncated to max_len) and mask "l" bool."""
+    """-> ids "l" (zero-padded / truncated to max_len, as openpi truncates, with a warning once per process) and
+    mask "l" bool."""
+    if len(ids) > max_len:
+        global _WARNED_TRUNCATION
+        if not _WARNED_TRUNCATION:
+            _WARNED_TRUNCATION = True
+            warnings.warn(f"a prompt of {len(ids)} tokens is cut to the model's max_token_len={max_len}: the end of "
+                          "the prompt (pi0.5: the state, or the end of the instruction) is lost; raise max_token_len "
+                          "(warned once per process)", stacklevel=2)  # fmt: skip
     ids = ids[:max_len]
     if ids and max(ids) >= vocab_size:
         raise ValueError(f"token id {max(ids)} >= model vocab size {vocab_size}: tokenizer and model do not match")
