@@ -12,3 +12,42 @@ def test_params_prints_the_efficiency_table(capsys):
 def test_unknown_command_is_an_error():
     with pytest.raises(SystemExit, match="unknown command"):
         main(["trian"])
+
+
+def _flag_help(argv: list[str], capsys) -> dict[str, str]:
+    """`acot ARGV --help` (tyro's boxed layout) -> {flag: its help text without the default}."""
+    import contextlib
+    import re
+
+    with contextlib.suppress(SystemExit):
+        main([*argv, "--help"])
+    entries: dict[str, str] = {}
+    flag = None
+    for line in capsys.readouterr().out.splitlines():
+        body = line.strip().strip("│").strip()
+        if not body or body[0] in "╭╰─":
+            continue
+        if body.startswith("-"):
+            flag, *text = re.split(r"\s{2,}", body, maxsplit=1)
+            entries[flag] = text[0] if text else ""
+        elif flag is not None and line.startswith("│" + " " * 10):  # the wrapped rest of the help column
+            entries[flag] += " " + body
+    return {k: re.sub(r"\s*\((default: .*|required)\)$", "", v).strip() for k, v in entries.items()}
+
+
+COMMANDS_WITH_FLAGS = [["train", "tiny"], ["quickstart"], ["ablate"], ["pretrain"], ["grid", "finetune"], ["eval"],
+                      ["serve"], ["collect"], ["stats"], ["import"], ["bench", "latency"]]  # fmt: skip
+
+
+@pytest.mark.parametrize("argv", COMMANDS_WITH_FLAGS)
+def test_every_flag_has_its_own_help(argv, capsys, monkeypatch):
+    """tyro takes a field's help from the comment above it, and an uncommented field inherits the comment above
+    the previous one: `--data.state-key` once showed the `cameras` text. No two flags may share a help text."""
+    monkeypatch.setenv("COLUMNS", "200")
+    helps = _flag_help(argv, capsys)
+    assert len(helps) > 3, helps
+    owners: dict[str, list[str]] = {}
+    for flag, text in helps.items():
+        if text:
+            owners.setdefault(text, []).append(flag)
+    assert {t: f for t, f in owners.items() if len(f) > 1} == {}

@@ -39,8 +39,8 @@ class DataConfig:
     root: str = ""
     # model camera name -> dataset feature key; an empty dict maps the dataset's cameras in order.
     cameras: dict[str, str] = field(default_factory=dict)
-    state_key: str = "observation.state"
-    action_key: str = "action"
+    state_key: str = "observation.state"  # dataset feature of the robot state
+    action_key: str = "action"  # dataset feature of the actions
     # True for the action dims that become deltas relative to the state (grippers stay absolute); () = absolute.
     delta_mask: tuple[bool, ...] = ()
     # None = as the official code for the model: z-score for ACoT models (the official data configs set

@@ -64,14 +64,14 @@ class TrainConfig:
     freeze_llm: bool | None = None
     # With a frozen LLM, keep its token embedding trainable (the official VLABench and Go-1 wipe / pour presets).
     train_llm_embedder: bool = False
-    freeze_vision: bool = False
-    seed: int = 0
-    save_every: int = 500
-    keep_checkpoints: int = 3
-    log_every: int = 10
-    num_workers: int = 0
-    resume: bool = False
-    device: str = "auto"
+    freeze_vision: bool = False  # freeze the SigLIP tower (its projector still trains)
+    seed: int = 0  # model initialization, data order and augmentation
+    save_every: int = 500  # steps between checkpoints
+    keep_checkpoints: int = 3  # only the newest N checkpoints stay on disk (0: all)
+    log_every: int = 10  # steps between metrics.jsonl lines
+    num_workers: int = 0  # DataLoader worker processes (0: load in the training process)
+    resume: bool = False  # continue from the newest checkpoint in the output folder
+    device: str = "auto"  # auto = CUDA when available, else CPU; or a torch device string
     gradient_checkpointing: bool = False  # recompute layer activations in backward: less memory, ~30% slower
     fsdp: bool = False  # FSDP2 sharding under torchrun (the paper-size model); DDP otherwise
     # torch.compile of the prefix / SigLIP layers, the denoisers (per expert layer under FSDP2) and the IAR
