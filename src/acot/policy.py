@@ -10,7 +10,6 @@ same `infer`, so a rollout runs unchanged against a remote policy server.
 
 from __future__ import annotations
 
-import json
 import threading
 import time
 from pathlib import Path
@@ -23,6 +22,7 @@ from acot.config import ModelConfig
 from acot.data.dataset import collate_observations
 from acot.data.pipeline import InputTransform, OutputTransform
 from acot.data.transforms import Normalizer
+from acot.files import read_json
 from acot.models import ACoTPolicy
 from acot.training.checkpoint import CheckpointError, load_weights, resolve_policy_path, weights_file
 
@@ -47,16 +47,13 @@ def load_checkpoint_parts(path: str | Path) -> tuple[ModelConfig, dict, Normaliz
     errors naming the file."""
     weights_file(path)
     path = Path(path)
+    config = read_json(path / "config.json", CheckpointError)
     try:
-        config = json.loads((path / "config.json").read_text())
         model_cfg = ModelConfig.from_dict(config["model"])
         spec = config["inputs"]
-    except (json.JSONDecodeError, KeyError, TypeError, ValueError) as exc:
+    except (KeyError, TypeError, ValueError) as exc:
         raise CheckpointError(f"{path / 'config.json'}: malformed checkpoint config ({exc!r})") from None
-    try:
-        normalizer = Normalizer.from_json(json.loads((path / "norm_stats.json").read_text()), str(path))
-    except json.JSONDecodeError as exc:
-        raise CheckpointError(f"{path / 'norm_stats.json'}: not valid JSON ({exc})") from None
+    normalizer = Normalizer.from_json(read_json(path / "norm_stats.json", CheckpointError), str(path))
     return model_cfg, spec, normalizer, config
 
 

@@ -35,7 +35,7 @@ def test_the_plugin_names_the_extra_when_lerobot_is_missing():
 
 
 def test_conversion_refuses_what_is_not_an_acot_lerobot_checkpoint(tmp_path):
-    with pytest.raises(LeRobotCheckpointError, match="config.json not found"):
+    with pytest.raises(LeRobotCheckpointError, match="config.json: file not found: not a LeRobot"):
         import_lerobot_policy(tmp_path, tmp_path / "out")
     (tmp_path / "config.json").write_text(json.dumps({"type": "pi05"}))
     with pytest.raises(LeRobotCheckpointError, match="policy type 'pi05', not 'acot'"):

@@ -37,6 +37,8 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
+from acot.files import read_json
+
 CODEBASE_VERSION = "v3.0"
 DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
 VIDEO_PATH = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
@@ -65,15 +67,6 @@ REPORT_VIDEO = {"codec": "libx264", "options": {"g": "2", "crf": "18"}}
 
 class DatasetError(ValueError):
     """A dataset on disk is missing something or is inconsistent; the message names the file."""
-
-
-def _read_json(path: Path) -> dict:
-    if not path.is_file():
-        raise DatasetError(f"{path}: file not found (is this a LeRobot v3 dataset folder?)")
-    try:
-        return json.loads(path.read_text())
-    except json.JSONDecodeError as exc:
-        raise DatasetError(f"{path}: not valid JSON ({exc})") from None
 
 
 def _read_parquet(path: Path, columns: list[str] | None = None) -> pa.Table:
@@ -146,7 +139,7 @@ class LeRobotDataset:
 
     def __init__(self, root: str | Path, max_open_videos: int = 8):
         self.root = Path(root)
-        self.info = _read_json(self.root / "meta/info.json")
+        self.info = read_json(self.root / "meta/info.json", DatasetError, "not found: not a LeRobot v3 dataset folder?")
         version = str(self.info.get("codebase_version", ""))
         if not version.startswith("v3"):
             raise DatasetError(f"{self.root / 'meta/info.json'}: codebase_version {version!r}, expected v3.x")

@@ -27,6 +27,7 @@ from torch import nn
 
 from acot.config import ModelConfig
 from acot.data.transforms import FeatureStats, Normalizer
+from acot.files import read_json
 from acot.models import ACoTPolicy
 from acot.training.export import _new_folder, _publish
 from acot.training.train import TrainConfig
@@ -60,18 +61,12 @@ def model_config_of(fields: dict) -> ModelConfig:
     return TrainConfig(**{ours: fields[theirs] for theirs, ours in MODEL_FIELDS.items()}).model_config()
 
 
-def _read_json(path: Path) -> dict:
-    if not path.is_file():
-        raise LeRobotCheckpointError(f"{path} not found: not a LeRobot pretrained_model folder")
-    try:
-        return json.loads(path.read_text())
-    except json.JSONDecodeError as exc:
-        raise LeRobotCheckpointError(f"{path}: not valid JSON ({exc})") from None
+_NOT_FOUND = "file not found: not a LeRobot pretrained_model folder"
 
 
 def read_normalizer(folder: Path) -> Normalizer:
     """The statistics and mode of the preprocessor's normalizer step."""
-    pipeline = _read_json(folder / PREPROCESSOR)
+    pipeline = read_json(folder / PREPROCESSOR, LeRobotCheckpointError, _NOT_FOUND)
     steps = [s for s in pipeline.get("steps", []) if s.get("registry_name") == "normalizer_processor"]
     if len(steps) != 1:
         raise LeRobotCheckpointError(f"{folder / PREPROCESSOR}: expected one normalizer_processor step, got {steps}")
@@ -112,7 +107,7 @@ class _Wrapped(nn.Module):
 def import_lerobot_policy(folder: str | Path, out: str | Path) -> Path:
     """LeRobot `pretrained_model/` of an acot policy -> an exported policy folder at OUT (made, never overwritten)."""
     folder = Path(folder)
-    config = _read_json(folder / "config.json")
+    config = read_json(folder / "config.json", LeRobotCheckpointError, _NOT_FOUND)
     if config.get("type") != "acot":
         raise LeRobotCheckpointError(f"{folder / 'config.json'}: policy type {config.get('type')!r}, not 'acot'")
     model_cfg = model_config_of(config)
