@@ -9,6 +9,16 @@ from acot.data.lerobot import DatasetError, LeRobotDataset, LeRobotWriter
 from tests.data.helpers import write_dataset
 
 
+def _set_value(root, column: str, row: int, change) -> pa.Table:
+    """Replace one row's value of a column in the first data file (change: old value -> new); -> the old table."""
+    path = root / "data/chunk-000/file-000.parquet"
+    table = pq.read_table(path)
+    values = table[column].to_pylist()
+    values[row] = change(values[row])
+    pq.write_table(table.set_column(table.column_names.index(column), column, pa.array(values)), path)
+    return table
+
+
 @pytest.mark.parametrize("video", [True, False])
 def test_write_then_read_round_trip(tmp_path, video):
     root = write_dataset(tmp_path / "ds", episodes=3, length=10, video=video)
@@ -41,11 +51,7 @@ def test_missing_info_is_named(tmp_path):
 
 def test_nan_actions_are_named(tmp_path):
     root = write_dataset(tmp_path / "ds", episodes=2, length=5, video=False)
-    path = root / "data/chunk-000/file-000.parquet"
-    table = pq.read_table(path)
-    actions = table["action"].to_pylist()
-    actions[7][2] = float("nan")
-    pq.write_table(table.set_column(table.column_names.index("action"), "action", pa.array(actions)), path)
+    _set_value(root, "action", 7, lambda row: [*row[:2], float("nan"), *row[3:]])
     with pytest.raises(DatasetError, match=r"file-000.parquet.*'action'.*row 7"):
         LeRobotDataset(root)
 
@@ -115,11 +121,8 @@ def test_episode_and_video_spans_must_agree(tmp_path):
 
 def test_every_frame_needs_a_known_task(tmp_path):
     root = write_dataset(tmp_path / "ds", episodes=2, length=5, video=False)
+    table = _set_value(root, "task_index", 3, lambda _: 7)
     path = root / "data/chunk-000/file-000.parquet"
-    table = pq.read_table(path)
-    tasks = table["task_index"].to_pylist()
-    tasks[3] = 7
-    pq.write_table(table.set_column(table.column_names.index("task_index"), "task_index", pa.array(tasks)), path)
     with pytest.raises(DatasetError, match=r"file-000.parquet: task_index values \[7\] are not in .*tasks.parquet"):
         LeRobotDataset(root)
     pq.write_table(table.drop(["task_index"]), path)
