@@ -57,7 +57,7 @@ class PretrainConfig:
     tasks: tuple[str, ...] = ()  # () = pretrain_tasks(): the 40 MT50 tasks outside MT10
     demos: int = 10  # scripted demonstrations per task
     model: str = "pi05"
-    steps: int = 8000  # ~75 min at the measured 57 samples/s (batch 32, 2 cores); collection ~10 min (README)
+    steps: int = 8000  # ~90 min at the measured 47.7 samples/s (batch 32, 2 cores); collection ~6 min (README)
     batch_size: int = 32
     peak_lr: float = 5e-4
     warmup_steps: int = 200
