@@ -167,3 +167,20 @@ def test_a_measured_noise_scale_reaches_the_noisy_truth_model_only():
     assert preset == make_config("acot_ref_noise").head_reference
     teacher = dataclasses.replace(tiny_preset((0.5,)), model="acot").model_config()
     assert teacher.head_reference.mode == "teacher" and teacher.head_reference.noise_std == ()
+
+
+def test_an_interrupted_base_training_keeps_the_collection_budget(tmp_path, monkeypatch):
+    """The collection's wall-clock is measured once (a resumed run finds the data): it must be on disk before
+    training starts, or a training killed mid-way loses it for good."""
+    import acot.research
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(acot.research, "train_cell", interrupted)
+    cfg = PretrainConfig(out=str(tmp_path), tasks=("handle-press-v3",), demos=1, steps=2, batch_size=4,
+                         warmup_steps=1, workers=0)  # fmt: skip
+    with pytest.raises(KeyboardInterrupt):
+        pretrain(cfg, progress=False)
+    saved = json.loads((tmp_path / "budget.json").read_text())
+    assert saved["collect_s"] > 0 and saved["frames"] > 0 and "train_s" not in saved

@@ -104,6 +104,7 @@ def pretrain(cfg: PretrainConfig, progress: bool = True) -> dict:
     timing |= {"tasks": list(tasks), "demos_per_task": cfg.demos, "frames": frames}
     if timing.get("collect_s"):
         timing["collect_frames_per_s"] = frames / timing["collect_s"]
+    budget_file.write_text(json.dumps(timing, indent=2))  # now: an interrupted training must not lose it
     budget = Budget(steps=cfg.steps, batch_size=cfg.batch_size, peak_lr=cfg.peak_lr, warmup_steps=cfg.warmup_steps)
     last = latest_checkpoint(root / "train")
     start = time.perf_counter()
