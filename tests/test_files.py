@@ -42,3 +42,23 @@ def test_callers_raise_their_own_error(tmp_path):
         (tmp_path / name).write_text("{")
     with pytest.raises(CheckpointError, match="config.json: not valid JSON"):
         load_checkpoint_parts(tmp_path)
+
+
+def test_write_json_replaces_the_file_whole_or_not_at_all(tmp_path, monkeypatch):
+    from pathlib import Path
+
+    from acot.files import write_json
+
+    path = tmp_path / "budget.json"
+    write_json(path, {"collect_s": 1.5})
+    write_json(path, {"collect_s": 2.5, "train_s": 3.0})
+    assert read_json(path) == {"collect_s": 2.5, "train_s": 3.0} and sorted(tmp_path.iterdir()) == [path]
+
+    def killed_mid_write(self, text, *args, **kwargs):
+        open(self, "w").write(text[: len(text) // 2])
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(Path, "write_text", killed_mid_write)
+    with pytest.raises(KeyboardInterrupt):
+        write_json(path, {"collect_s": 9.0, "train_s": 9.0})
+    assert read_json(path) == {"collect_s": 2.5, "train_s": 3.0}

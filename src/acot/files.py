@@ -1,9 +1,11 @@
 """Reading the project's JSON files (dataset metadata, checkpoint configs and statistics, LeRobot exports) with
-errors that name the file: each caller passes the error class of its own domain."""
+errors that name the file (each caller passes the error class of its own domain), and writing the small ones a
+resumed run reads back, atomically."""
 
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 
@@ -20,3 +22,12 @@ def read_json(path: str | Path, error: type[Exception] = ValueError, missing: st
     if not isinstance(data, dict):
         raise error(f"{path}: expected a JSON object at the top level, got {type(data).__name__}")
     return data
+
+
+def write_json(path: str | Path, data: dict, indent: int | None = 2) -> None:
+    """Write DATA to PATH through a temporary file and a rename: a run killed mid-write leaves the old file (or
+    none), never a truncated one that the resumed run cannot read."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps(data, indent=indent))
+    os.replace(tmp, path)

@@ -30,6 +30,7 @@ from acot.config import PRESETS, make_config
 from acot.eval.rollout import EvalConfig, evaluate
 from acot.eval.stats import mcnemar_exact, mean_interval, paired_bootstrap
 from acot.experiments import Budget, Cell, ensure_dataset, eval_config, train_cell
+from acot.files import read_json, write_json
 from acot.sim import metaworld as mw
 
 # Evaluation tasks never seen in pretraining: the quickstart's and the MT10 set (sim/metaworld.py).
@@ -93,7 +94,7 @@ def pretrain(cfg: PretrainConfig, progress: bool = True) -> dict:
     root = Path(cfg.out)
     root.mkdir(parents=True, exist_ok=True)
     budget_file = root / "budget.json"
-    timing = json.loads(budget_file.read_text()) if budget_file.is_file() else {}
+    timing = read_json(budget_file) if budget_file.is_file() else {}
     tasks = cfg.tasks or pretrain_tasks()
     had_data = (root / "data" / "meta" / "info.json").is_file()
     start = time.perf_counter()
@@ -104,7 +105,7 @@ def pretrain(cfg: PretrainConfig, progress: bool = True) -> dict:
     timing |= {"tasks": list(tasks), "demos_per_task": cfg.demos, "frames": frames}
     if timing.get("collect_s"):
         timing["collect_frames_per_s"] = frames / timing["collect_s"]
-    budget_file.write_text(json.dumps(timing, indent=2))  # now: an interrupted training must not lose it
+    write_json(budget_file, timing)  # now: an interrupted training must not lose it
     budget = Budget(steps=cfg.steps, batch_size=cfg.batch_size, peak_lr=cfg.peak_lr, warmup_steps=cfg.warmup_steps)
     last = latest_checkpoint(root / "train")
     start = time.perf_counter()
@@ -113,7 +114,7 @@ def pretrain(cfg: PretrainConfig, progress: bool = True) -> dict:
         timing["train_s"] = timing.get("train_s", 0.0) + time.perf_counter() - start
     timing |= {"steps": cfg.steps, "batch_size": cfg.batch_size, "checkpoint": str(ckpt),
                "train_samples_per_s": _metrics_rate(root / "train" / "metrics.jsonl")}  # fmt: skip
-    budget_file.write_text(json.dumps(timing, indent=2))
+    write_json(budget_file, timing)
     # What --init-from does with it for ACoT: the EAR and the head from its action expert, IAR and AGP fresh.
     report = load_pretrained(ACoTPolicy(make_config("acot", "tiny")), ckpt)
     (root / "acot_init_report.txt").write_text(report.summary() + "\n")
@@ -223,14 +224,14 @@ def _timed_train(cell: Cell, data: Path, out: Path, budget: Budget, progress: bo
     from acot.training.checkpoint import latest_checkpoint
 
     timing_file = out / "timing.json"
-    timing = json.loads(timing_file.read_text()) if timing_file.is_file() else {}
+    timing = read_json(timing_file) if timing_file.is_file() else {}
     last = latest_checkpoint(out / "train")
     start = time.perf_counter()
     ckpt = train_cell(cell, data, out, budget, progress)
     if last != ckpt:
         timing["train_s"] = timing.get("train_s", 0.0) + time.perf_counter() - start
         out.mkdir(parents=True, exist_ok=True)
-        timing_file.write_text(json.dumps(timing))
+        write_json(timing_file, timing, indent=None)
     return ckpt
 
 
@@ -240,13 +241,13 @@ def run_grid_cell(cell: Cell, data: Path, out: Path, cfg: GridConfig, heldout: P
 
     ckpt = _timed_train(cell, data, out, cfg.budget, progress)
     timing_file = out / "timing.json"
-    timing = json.loads(timing_file.read_text()) if timing_file.is_file() else {}
+    timing = read_json(timing_file) if timing_file.is_file() else {}
     start = time.perf_counter()
     had_eval = (out / "eval" / "results.json").is_file()
     episodes = evaluated(ckpt, eval_config(cfg.tasks, cfg.budget, cell.seed), out / "eval", progress)
     if not had_eval:
         timing["eval_s"] = time.perf_counter() - start
-        timing_file.write_text(json.dumps(timing))
+        write_json(timing_file, timing, indent=None)
     result = {"cell": cell.folder, "checkpoint": str(ckpt), "timing": timing,
               "outcomes": {(e["task"], e["episode"]): bool(e["success"]) for e in episodes}}  # fmt: skip
     if heldout is not None:
