@@ -71,14 +71,16 @@ def _scalar(obj: dict) -> np.generic:
     return out
 
 
+_MARKERS = frozenset({"__ndarray__", "__npgeneric__", b"__ndarray__", b"__npgeneric__"})
+
+
 def _decode(pairs: list[tuple]):
     obj = dict(pairs)
     if len(obj) != len(pairs):  # msgpack itself lets the last of two equal keys win
         seen = set()
         dup = next(k for k, _ in pairs if k in seen or seen.add(k))
         raise WireError(f"a map holds the key {dup!r:.60} twice")
-    keys = {k.decode("latin-1") if isinstance(k, bytes) else k for k in obj}
-    if not keys & {"__ndarray__", "__npgeneric__"}:
+    if _MARKERS.isdisjoint(obj):  # an ordinary map: every map of every request passes here
         return obj
     fields = {k.decode("latin-1") if isinstance(k, bytes) else k: v for k, v in obj.items()}
     return _array(fields) if "__ndarray__" in fields else _scalar(fields)
