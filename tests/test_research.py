@@ -135,12 +135,13 @@ def test_grid_trains_evaluates_pairs_and_resumes(base, tmp_path, monkeypatch):
     assert len(errors["reference_rms"]) == 4
     assert sum(x * x for x in errors["reference_rms"]) / 4 == pytest.approx(errors["reference"], rel=1e-6)
     # A rerun reads every cell back: nothing trains or evaluates again.
+    import acot.eval.rollout
     import acot.research as research
     import acot.sim.collect
     import acot.training.train
 
     monkeypatch.setattr(acot.training.train, "train", lambda *a, **k: pytest.fail("trained a finished cell"))
-    monkeypatch.setattr(research, "evaluate", lambda *a, **k: pytest.fail("evaluated a finished cell"))
+    monkeypatch.setattr(acot.eval.rollout, "evaluate", lambda *a, **k: pytest.fail("evaluated a finished cell"))
     monkeypatch.setattr(acot.sim.collect, "collect", lambda *a, **k: pytest.fail("collected again"))
     assert grid(cfg, progress=False)["table"] == table
     # Results of other episode configurations are never compared.

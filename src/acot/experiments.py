@@ -97,6 +97,11 @@ def ensure_dataset(root: Path, tasks: tuple[str, ...], episodes: int, workers: i
     return root
 
 
+def finished(checkpoint: Path | None, steps: int) -> bool:
+    """Whether CHECKPOINT (a run's latest) is the final one of a STEPS-step training."""
+    return checkpoint is not None and checkpoint.name == f"step_{steps:06d}"
+
+
 def train_cell(cell: Cell, data: Path, out: Path, budget: Budget, progress: bool) -> Path:
     """Train (or resume, or skip when finished) -> the final checkpoint."""
     from acot.data.dataset import DataConfig
@@ -105,7 +110,7 @@ def train_cell(cell: Cell, data: Path, out: Path, budget: Budget, progress: bool
 
     run = out / "train"
     last = latest_checkpoint(run)
-    if last is not None and last.name == f"step_{budget.steps:06d}":
+    if finished(last, budget.steps):
         return last
     cfg = dataclasses.replace(
         tiny_preset(cell.ref_noise_std),
@@ -135,7 +140,7 @@ def eval_config(tasks: tuple[str, ...], budget: Budget, seed: int, perturb: str 
 
 
 def eval_cell(ckpt: Path, out: Path, tasks: tuple[str, ...], budget: Budget, seed: int, progress: bool) -> dict:
-    return evaluate_cached(str(ckpt), eval_config(tasks, budget, seed), out / "eval", progress)
+    return evaluate_cached(str(ckpt), eval_config(tasks, budget, seed), out / "eval", progress)["summary"]
 
 
 def run_cell(cell: Cell, data: Path, root: Path, tasks: tuple[str, ...], budget: Budget, progress: bool) -> dict:

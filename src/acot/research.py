@@ -27,9 +27,9 @@ from typing import Literal
 import numpy as np
 
 from acot.config import PRESETS, make_config
-from acot.eval.rollout import EvalConfig, evaluate
+from acot.eval.rollout import evaluate_cached
 from acot.eval.stats import mcnemar_exact, mean_interval, paired_bootstrap
-from acot.experiments import Budget, Cell, ensure_dataset, eval_config, train_cell
+from acot.experiments import Budget, Cell, ensure_dataset, eval_config, finished, train_cell
 from acot.files import read_json, write_json
 from acot.sim import metaworld as mw
 
@@ -89,7 +89,6 @@ def pretrain(cfg: PretrainConfig, progress: bool = True) -> dict:
     from acot.data.lerobot import LeRobotDataset
     from acot.models import ACoTPolicy
     from acot.models.weights import load_pretrained
-    from acot.training.checkpoint import latest_checkpoint
 
     root = Path(cfg.out)
     root.mkdir(parents=True, exist_ok=True)
@@ -107,11 +106,7 @@ def pretrain(cfg: PretrainConfig, progress: bool = True) -> dict:
         timing["collect_frames_per_s"] = frames / timing["collect_s"]
     write_json(budget_file, timing)  # now: an interrupted training must not lose it
     budget = Budget(steps=cfg.steps, batch_size=cfg.batch_size, peak_lr=cfg.peak_lr, warmup_steps=cfg.warmup_steps)
-    last = latest_checkpoint(root / "train")
-    start = time.perf_counter()
-    ckpt = train_cell(Cell("base", cfg.model, cfg.seed), data, root, budget, progress)
-    if last is None or last != ckpt:  # trained in this session
-        timing["train_s"] = timing.get("train_s", 0.0) + time.perf_counter() - start
+    ckpt, timing = _timed_train(Cell("base", cfg.model, cfg.seed), data, root, budget, budget_file, progress)
     timing |= {"steps": cfg.steps, "batch_size": cfg.batch_size, "checkpoint": str(ckpt),
                "train_samples_per_s": _metrics_rate(root / "train" / "metrics.jsonl")}  # fmt: skip
     write_json(budget_file, timing)
@@ -140,8 +135,6 @@ def resolve_base(path: str | Path) -> Path:
 # ------------------------------------------------------------------------------------------------ grid
 Init = Literal["scratch", "base"]
 Recipe = Literal["official", "trainable"]
-# What decides an episode's outcome besides the policy: results are only compared when these agree.
-EPISODE_KEYS = ("tasks", "episodes", "replan", "max_steps", "perturb", "seed", "image_size", "cameras", "sim")
 
 
 @dataclass(frozen=True)
@@ -204,50 +197,36 @@ def grid_cell(cfg: GridConfig, model: str, init: str, recipe: str, seed: int, ba
     return Cell(name, model, seed, init_from=base if init == "base" else "", freeze_llm=frozen, ref_noise_std=noise)
 
 
-def evaluated(ckpt: Path, ev: EvalConfig, folder: Path, progress: bool) -> list[dict]:
-    """Per-episode outcomes of CKPT under EV, read back from FOLDER/results.json when it was evaluated there on
-    the same episode configurations (an error otherwise: never compare different episodes)."""
-    done = folder / "results.json"
-    if done.is_file():
-        saved = json.loads(done.read_text())
-        want = json.loads(json.dumps(dataclasses.asdict(ev)))
-        differ = [k for k in EPISODE_KEYS if saved["config"].get(k) != want[k]]
-        if differ:
-            raise ValueError(f"{done} was evaluated with other {differ} ({[saved['config'].get(k) for k in differ]} "
-                             f"vs {[want[k] for k in differ]}): remove it or choose another --out")  # fmt: skip
-        return saved["episodes"]
-    return evaluate(str(ckpt), ev, folder, progress=progress)["episodes"]
-
-
-def _timed_train(cell: Cell, data: Path, out: Path, budget: Budget, progress: bool) -> Path:
-    """train_cell, adding this session's training wall-clock to OUT/timing.json."""
+def _timed_train(cell: Cell, data: Path, out: Path, budget: Budget, timing_file: Path,
+                 progress: bool) -> tuple[Path, dict]:  # fmt: skip
+    """train_cell, adding this session's training wall-clock to TIMING_FILE's "train_s" (summed over the sessions
+    that trained it) -> (final checkpoint, the timing now in the file)."""
     from acot.training.checkpoint import latest_checkpoint
 
-    timing_file = out / "timing.json"
     timing = read_json(timing_file) if timing_file.is_file() else {}
     last = latest_checkpoint(out / "train")
     start = time.perf_counter()
     ckpt = train_cell(cell, data, out, budget, progress)
-    if last != ckpt:
+    if last != ckpt:  # trained in this session
         timing["train_s"] = timing.get("train_s", 0.0) + time.perf_counter() - start
-        out.mkdir(parents=True, exist_ok=True)
-        write_json(timing_file, timing, indent=None)
-    return ckpt
+        timing_file.parent.mkdir(parents=True, exist_ok=True)
+        write_json(timing_file, timing)
+    return ckpt, timing
 
 
 def run_grid_cell(cell: Cell, data: Path, out: Path, cfg: GridConfig, heldout: Path | None, progress: bool) -> dict:
     """Train, evaluate and (with HELDOUT) measure one cell; -> {"outcomes": {(task, episode): success}, ...}."""
     from acot.eval.offline import action_errors
 
-    ckpt = _timed_train(cell, data, out, cfg.budget, progress)
     timing_file = out / "timing.json"
-    timing = read_json(timing_file) if timing_file.is_file() else {}
+    ckpt, timing = _timed_train(cell, data, out, cfg.budget, timing_file, progress)
     start = time.perf_counter()
     had_eval = (out / "eval" / "results.json").is_file()
-    episodes = evaluated(ckpt, eval_config(cfg.tasks, cfg.budget, cell.seed), out / "eval", progress)
+    episodes = evaluate_cached(str(ckpt), eval_config(cfg.tasks, cfg.budget, cell.seed), out / "eval",
+                               progress)["episodes"]  # fmt: skip
     if not had_eval:
         timing["eval_s"] = time.perf_counter() - start
-        write_json(timing_file, timing, indent=None)
+        write_json(timing_file, timing)
     result = {"cell": cell.folder, "checkpoint": str(ckpt), "timing": timing,
               "outcomes": {(e["task"], e["episode"]): bool(e["success"]) for e in episodes}}  # fmt: skip
     if heldout is not None:
@@ -391,8 +370,7 @@ def grid(cfg: GridConfig, progress: bool = True) -> dict:
             cell = grid_cell(cfg, model, init, recipe, seed, base)
             out = cells_dir / cell.folder
             last = latest_checkpoint(out / "train")
-            trained = last is not None and last.name == f"step_{cfg.budget.steps:06d}"
-            seen[cell.folder] = (trained, (out / "eval" / "results.json").is_file())
+            seen[cell.folder] = (finished(last, cfg.budget.steps), (out / "eval" / "results.json").is_file())
         lines = [f"{name:60s} trained={t} evaluated={e}" for name, (t, e) in seen.items()]
         todo = sum(not t for t, _ in seen.values()), sum(not e for _, e in seen.values())
         print("\n".join(lines) + f"\n{len(seen)} cells; to train {todo[0]}, to evaluate {todo[1]}")

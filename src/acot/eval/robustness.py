@@ -25,7 +25,7 @@ def robustness(policy, cfg: EvalConfig, out_dir: str | Path, level: int = 2, pro
     for dim in COLUMNS:
         perturbed = dataclasses.replace(cfg, perturb=f"{dim}:{level}")
         rates[dim] = evaluate_cached(policy, perturbed, out_dir / dim, progress)
-    return {k: v["overall"]["success_rate"] for k, v in rates.items()}
+    return {k: v["summary"]["overall"]["success_rate"] for k, v in rates.items()}
 
 
 def robustness_table(rows: dict[str, dict[str, float]]) -> str:

@@ -172,9 +172,22 @@ def evaluate(policy: Policy | str, cfg: EvalConfig, out_dir: str | Path | None =
     return out
 
 
+# What decides an episode's outcome besides the policy: saved results are reused only when these agree.
+EPISODE_KEYS = ("tasks", "episodes", "replan", "max_steps", "perturb", "seed", "image_size", "cameras", "sim")
+
+
 def evaluate_cached(policy: Policy | str, cfg: EvalConfig, out_dir: Path, progress: bool = True) -> dict:
-    """The summary of OUT_DIR/results.json when an earlier run finished it; otherwise evaluate into OUT_DIR."""
+    """OUT_DIR/results.json ({"config", "summary", "episodes"}) when an earlier run evaluated the same episode
+    configurations there; otherwise evaluate into OUT_DIR. Saved results of other episodes are an error, never
+    reused: a comparison must never mix different episodes."""
     done = Path(out_dir) / "results.json"
-    if done.is_file():
-        return json.loads(done.read_text())["summary"]
-    return evaluate(policy, cfg, out_dir, progress=progress)["summary"]
+    if not done.is_file():
+        return evaluate(policy, cfg, out_dir, progress=progress)
+    saved = json.loads(done.read_text())
+    want = json.loads(json.dumps(asdict(cfg)))  # tuples -> lists, as saved
+    differ = [k for k in EPISODE_KEYS if saved.get("config", {}).get(k) != want[k]]
+    if differ:
+        was = [saved.get("config", {}).get(k) for k in differ]
+        raise ValueError(f"{done} was evaluated with other {differ} ({was} vs {[want[k] for k in differ]}): remove "
+                         "it or choose another output folder")
+    return saved
