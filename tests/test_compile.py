@@ -300,3 +300,7 @@ def test_cuda_graph_sampler_replays_static_buffers():
     with pytest.raises(ValueError, match="changed"):  # a captured call's Python arguments are part of the graph
         functools.partial(sampler.graphs[(2, None, None)], {"obs": inputs(cfg, 2)[0], "noise": None,
                                                            "ref_noise": inputs(cfg, 2)[2]})()  # fmt: skip
+    obs, noise, ref_noise = inputs(cfg, 2)
+    with_state = dataclasses.replace(obs, state=torch.zeros(2, cfg.action_dim) if obs.state is None else None)
+    with pytest.raises(ValueError, match="changed its cameras or its state"):  # the captured buffers no longer fit
+        sampler.graphs[(2, None, None)]({"obs": with_state, "noise": noise, "ref_noise": ref_noise})

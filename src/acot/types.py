@@ -14,6 +14,7 @@ step from t to t - dt is x <- x - dt * u.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 
 import torch
@@ -40,15 +41,24 @@ class Observation:
     def batch_size(self) -> int:
         return self.tokens.shape[0]
 
-    def to(self, device: torch.device | str) -> Observation:
+    def map(self, fn: Callable[[torch.Tensor], torch.Tensor]) -> Observation:
+        """The observation with FN applied to every tensor (moving, slicing, padding, cloning)."""
         return replace(
             self,
-            images={k: v.to(device) for k, v in self.images.items()},
-            image_masks={k: v.to(device) for k, v in self.image_masks.items()},
-            tokens=self.tokens.to(device),
-            token_mask=self.token_mask.to(device),
-            state=None if self.state is None else self.state.to(device),
+            images={k: fn(v) for k, v in self.images.items()},
+            image_masks={k: fn(v) for k, v in self.image_masks.items()},
+            tokens=fn(self.tokens),
+            token_mask=fn(self.token_mask),
+            state=None if self.state is None else fn(self.state),
         )
+
+    def tensors(self) -> list[torch.Tensor]:
+        """Every tensor, in a fixed order (the order `map` visits them)."""
+        out = [*self.images.values(), *self.image_masks.values(), self.tokens, self.token_mask]
+        return out if self.state is None else [*out, self.state]
+
+    def to(self, device: torch.device | str) -> Observation:
+        return self.map(lambda x: x.to(device))
 
 
 @dataclass(frozen=True)

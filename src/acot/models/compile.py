@@ -153,24 +153,11 @@ def pad_rows(x: torch.Tensor, rows: int) -> torch.Tensor:
 
 
 def pad_observation(obs: Observation, rows: int) -> Observation:
-    pad = functools.partial(pad_rows, rows=rows)
-    return Observation(
-        images={k: pad(v) for k, v in obs.images.items()},
-        image_masks={k: pad(v) for k, v in obs.image_masks.items()},
-        tokens=pad(obs.tokens),
-        token_mask=pad(obs.token_mask),
-        state=None if obs.state is None else pad(obs.state),
-    )
+    return obs.map(functools.partial(pad_rows, rows=rows))
 
 
 def slice_observation(obs: Observation, rows: slice) -> Observation:
-    return Observation(
-        images={k: v[rows] for k, v in obs.images.items()},
-        image_masks={k: v[rows] for k, v in obs.image_masks.items()},
-        tokens=obs.tokens[rows],
-        token_mask=obs.token_mask[rows],
-        state=None if obs.state is None else obs.state[rows],
-    )
+    return obs.map(lambda x: x[rows])
 
 
 class BucketedSampler:
@@ -274,13 +261,7 @@ def _clone_tree(x):
     if isinstance(x, torch.Tensor):
         return x.clone()
     if isinstance(x, Observation):
-        return Observation(
-            images={k: v.clone() for k, v in x.images.items()},
-            image_masks={k: v.clone() for k, v in x.image_masks.items()},
-            tokens=x.tokens.clone(),
-            token_mask=x.token_mask.clone(),
-            state=None if x.state is None else x.state.clone(),
-        )
+        return x.map(torch.clone)
     return x
 
 
@@ -290,13 +271,11 @@ def _copy_tree(dst, src) -> None:
     if isinstance(dst, torch.Tensor):
         dst.copy_(src)
     elif isinstance(dst, Observation):
-        for k in dst.images:
-            dst.images[k].copy_(src.images[k])
-            dst.image_masks[k].copy_(src.image_masks[k])
-        dst.tokens.copy_(src.tokens)
-        dst.token_mask.copy_(src.token_mask)
-        if dst.state is not None:
-            dst.state.copy_(src.state)
+        dst_tensors, src_tensors = dst.tensors(), src.tensors()
+        if list(dst.images) != list(src.images) or len(dst_tensors) != len(src_tensors):
+            raise ValueError("a captured call's observation changed its cameras or its state")
+        for d, s in zip(dst_tensors, src_tensors, strict=True):
+            d.copy_(s)
     elif dst != src:
         raise ValueError(f"a captured call's argument changed from {dst!r} to {src!r}")
 
