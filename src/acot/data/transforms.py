@@ -103,6 +103,9 @@ class Normalizer:
 
     def normalize(self, key: str, x: np.ndarray) -> np.ndarray:
         s = self._get(key)
+        if x.shape[-1:] != s.mean.shape:  # numpy would broadcast a 1-entry vector over every dim
+            raise ValueError(f"{key!r} has {x.shape[-1] if x.ndim else 'no'} dims (shape {x.shape}); its "
+                             f"normalization statistics have {s.mean.shape[0]}")  # fmt: skip
         if self.mode == "mean_std":
             return (x - s.mean) / (s.std + 1e-6)
         return 2.0 * (x - s.q01) / (s.q99 - s.q01 + 1e-6) - 1.0

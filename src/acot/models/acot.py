@@ -26,7 +26,7 @@ from acot.config import HeadReferenceConfig, ModelConfig
 from acot.models.agp import make_agp
 from acot.models.backbone import PrefixCache, VLMBackbone
 from acot.models.ear import ExplicitActionReasoner
-from acot.models.expert import FlowDenoiser, Guide
+from acot.models.expert import ExpertLayer, FlowDenoiser, Guide
 from acot.models.flow import euler_times, interpolate, masked_mse, sample_time, velocity_target
 from acot.models.iar import ImplicitActionReasoner
 from acot.types import ActionTargets, Observation
@@ -100,6 +100,20 @@ class ACoTPolicy(nn.Module):
         self.ear = ExplicitActionReasoner(cfg) if cfg.use_ear else None
         self.iar = ImplicitActionReasoner(cfg) if cfg.use_iar else None
         self.agp = make_agp(cfg) if cfg.uses_agp else None
+
+    # ------------------------------------------------------------------------------------------------ layers
+    def prefix_layers(self) -> list[nn.Module]:
+        """The VLM prefix layers, then the SigLIP encoder layers."""
+        return [*self.backbone.language_model.layers, *self.backbone.paligemma.vision_tower.encoder.layers]
+
+    def expert_layers(self) -> list[nn.Module]:
+        """Every layer of the head and EAR experts."""
+        return [m for m in self.modules() if isinstance(m, ExpertLayer)]
+
+    def transformer_layers(self) -> list[nn.Module]:
+        """Every transformer layer, one by one: the units FSDP2 shards, and the regions a per-layer compile
+        compiles (which must be the same modules, or a compiled region would span shards)."""
+        return self.prefix_layers() + self.expert_layers()
 
     # ------------------------------------------------------------------------------------------------ helpers
     def _guide(

@@ -37,7 +37,6 @@ import torch._dynamo
 from torch import nn
 
 from acot.models.acot import ACoTPolicy
-from acot.models.expert import ExpertLayer
 from acot.types import Observation
 
 SampleFn = Callable[..., dict[str, torch.Tensor | None]]
@@ -56,12 +55,6 @@ def inductor_options(device: torch.device | str) -> dict:
     """On CPU the generated code calls its kernels from C++ (`cpp_wrapper`): at the tiny size, where a denoising
     step is a few dozen small kernels, that halves the time spent between them (measured: 1.3 -> 0.96 ms/step)."""
     return {"cpp_wrapper": True} if torch.device(device).type == "cpu" else {}
-
-
-def prefix_regions(policy: ACoTPolicy) -> list[nn.Module]:
-    """The VLM prefix layers and the SigLIP encoder layers."""
-    backbone = policy.backbone
-    return [*backbone.language_model.layers, *backbone.paligemma.vision_tower.encoder.layers]
 
 
 def denoisers(policy: ACoTPolicy) -> list[nn.Module]:
@@ -88,11 +81,7 @@ def compile_for_training(
     per_layer: expert layers one by one (required under FSDP2, which shards each expert layer); otherwise each
     denoiser (AGP included) is one region, which measured ~5% faster on CPU. -> the number of regions compiled."""
     kw = {"backend": backend, "options": options, "limit": 8}
-    regions = prefix_regions(policy)
-    if per_layer:
-        regions += [m for m in policy.modules() if isinstance(m, ExpertLayer)]
-    else:
-        regions += denoisers(policy)
+    regions = policy.transformer_layers() if per_layer else policy.prefix_layers() + denoisers(policy)
     if policy.iar is not None:
         regions.append(policy.iar)
     return _wrap(regions, **kw)
@@ -117,7 +106,7 @@ def compile_for_inference(
     # Per bucket, the code objects shared by several regions hold 2 graphs each (the last prefix layer; the EAR and
     # the head denoiser); the limit leaves room for several policies in one process (benchmarks).
     kw = {"backend": backend, "options": options, "limit": 8 * len(buckets) + 8}
-    _wrap([*prefix_regions(policy), *([policy.iar] if policy.iar is not None else [])], **kw)
+    _wrap([*policy.prefix_layers(), *([policy.iar] if policy.iar is not None else [])], **kw)
     _wrap(denoisers(policy), "step", **kw)  # sampling calls `step` once per Euler step (FlowDenoiser.velocity_field)
     use_graphs = device.type == "cuda" if cuda_graphs is None else cuda_graphs
     if use_graphs and device.type != "cuda":

@@ -26,14 +26,13 @@ from torch.utils.checkpoint import checkpoint
 
 from acot.compat import enable_vision_checkpointing
 from acot.models import ACoTPolicy
-from acot.models.expert import ExpertLayer
 
 
 def enable_gradient_checkpointing(policy: ACoTPolicy) -> int:
     """Recompute each transformer layer's activations in the backward pass (the VLM prefix layers, the SigLIP
     encoder, every layer of the EAR and head experts). -> the number of expert layers wrapped."""
     enable_vision_checkpointing(policy.backbone.paligemma.vision_tower)
-    layers = [*policy.backbone.language_model.layers, *(m for m in policy.modules() if isinstance(m, ExpertLayer))]
+    layers = [*policy.backbone.language_model.layers, *policy.expert_layers()]
     for layer in layers:
         # An instance attribute shadows the class's forward; nn.Module.__call__ then runs the checkpoint.
         layer.forward = functools.partial(checkpoint, layer.forward, use_reentrant=False)
@@ -54,17 +53,10 @@ def shard_fsdp2(root: torch.nn.Module, policy: ACoTPolicy, mesh=None, mixed_bf16
     kw = {"mesh": mesh}
     if mixed_bf16:
         kw["mp_policy"] = MixedPrecisionPolicy(param_dtype=torch.bfloat16, reduce_dtype=torch.float32)
-    for unit in fsdp_units(policy):
+    for unit in policy.transformer_layers():
         fully_shard(unit, **kw)
     fully_shard(root, **kw)
     return root
-
-
-def fsdp_units(policy: ACoTPolicy) -> list[torch.nn.Module]:
-    """The modules FSDP2 shards one by one: every VLM, SigLIP and expert layer (the root owns the rest)."""
-    backbone = policy.backbone
-    units = [*backbone.language_model.layers, *backbone.paligemma.vision_tower.encoder.layers]
-    return units + [m for m in policy.modules() if isinstance(m, ExpertLayer)]
 
 
 # ------------------------------------------------------------------------------------------------ estimates
@@ -334,7 +326,7 @@ def estimate_memory(preset: str, setting: MemorySetting | str, size: str = "pape
     buffers = sum(x.numel() for x in policy.buffers())
     gathered = 0
     if s.fsdp:
-        units = fsdp_units(policy)
+        units = policy.transformer_layers()
         in_units = {id(p) for u in units for p in u.parameters()}
         root = sum(p.numel() for p in params if id(p) not in in_units)
         largest = max(sum(p.numel() for p in u.parameters()) for u in units)
