@@ -13,7 +13,8 @@ from acot.experiments import AblateConfig, Budget, QuickstartConfig, ablate, qui
 def short_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("qs")
     budget = Budget(steps=4, batch_size=4, warmup_steps=1, eval_episodes=1, max_steps=12, workers=1, videos=1)
-    cfg = QuickstartConfig(out=str(out), tasks=("reach-v3", "drawer-close-v3"), demos=1, budget=budget)
+    cfg = QuickstartConfig(out=str(out), tasks=("reach-v3", "drawer-close-v3"), demos=1, budget=budget,
+                           research=str(out / "no_grid.json"), base_budget=str(out / "no_base.json"))
     return cfg, quickstart(cfg, progress=False)
 
 
@@ -37,6 +38,35 @@ def test_quickstart_writes_every_artifact(short_run):
     saved = json.loads((root / "results.json").read_text())
     assert set(saved["results"]) == set(cfg.models) and saved["timing"]["total_s"] > 0
     assert (root / "data/meta/acot_norm_stats.json").is_file()
+    assert "## Which recipe wins" in report and "were not found" in report  # no grid was run for this one
+
+
+def grid_row(model: str, init: str, overall: float, versus: tuple[float, float, float] | None) -> dict:
+    row = {"model": model, "init": init, "recipe": "official", "frozen_llm": model != "pi05", "train_min": 20.0,
+           "eval_min": 5.0, "overall": {"mean": overall, "ci95": [overall - 0.1, overall + 0.1]}}  # fmt: skip
+    if versus:
+        row["vs_baseline"] = {"mean": versus[0], "ci95": list(versus[1:])}
+    return row
+
+
+def test_the_report_says_which_recipe_wins_and_its_cost(tmp_path):
+    from acot.experiments import recipe_section
+    from acot.files import write_json
+
+    grid, base = tmp_path / "finetune.json", tmp_path / "budget.json"
+    write_json(base, {"collect_s": 600.0, "train_s": 5400.0})
+    rows = [grid_row("pi05", "scratch", 0.5, None), grid_row("acot", "scratch", 0.52, (0.02, -0.05, 0.09)),
+            grid_row("pi05", "base", 0.6, None), grid_row("acot", "base", 0.75, (0.15, 0.05, 0.25))]  # fmt: skip
+    write_json(grid, {"rows": rows, "seeds": [0], "configs": 150})
+    text = "\n".join(recipe_section(grid, base, 60.0, 49.0))
+    assert "| acot | base | frozen | 75.0% | +15.0 [+5.0, +25.0] | 125 (base 100) |" in text
+    assert "| acot | scratch | frozen | 52.0% | +2.0 [-5.0, +9.0] | 25 |" in text
+    # Only the paired interval above zero wins; its cost counts the base's pretraining.
+    assert "**acot from base** beats the baseline" in text and "does not fit the 60-minute budget" in text
+    assert "acot from scratch** beats" not in text
+    rows[3] = grid_row("acot", "base", 0.62, (0.02, -0.01, 0.05))
+    write_json(grid, {"rows": rows, "seeds": [0], "configs": 150})
+    assert "**No ACoT recipe beats the baseline**" in "\n".join(recipe_section(grid, base, 60.0, 49.0))
 
 
 def test_quickstart_resumes_without_recomputing(short_run):

@@ -162,6 +162,58 @@ class QuickstartConfig:
     models: tuple[str, ...] = ("pi05", "acot")  # the baseline first
     budget: Budget = Budget()
     seed: int = 0
+    research: str = "runs/research/finetune.json"  # `acot grid finetune`'s numbers, for the report's recipe section
+    base_budget: str = "runs/base/budget.json"  # `acot pretrain`'s measured wall-clock (the base's cost)
+    budget_min: float = 60.0  # the quickstart's wall-clock budget on 2 cores
+
+
+def _pct_ci(stat: dict) -> str:
+    lo, hi = stat["ci95"]
+    return f"{100 * stat['mean']:+.1f} [{100 * lo:+.1f}, {100 * hi:+.1f}]"
+
+
+def recipe_section(research: Path, base_budget: Path, budget_min: float, run_min: float) -> list[str]:
+    """The report's answer to "which recipe wins, and at what cost": every row of `acot grid finetune`'s numbers
+    (RESEARCH) with its paired difference to the baseline and its wall-clock (a base row adds the base's
+    measured pretraining, BASE_BUDGET), and the verdict; without those numbers, where to get them."""
+    from acot.files import read_json
+
+    head = ["## Which recipe wins", "",
+            f"This run trains both models from scratch: that recipe fits the quickstart's {budget_min:.0f}-minute "
+            f"budget on 2 cores (this run: {run_min:.0f} min)."]  # fmt: skip
+    if not research.is_file():
+        return [*head[:-1], head[-1] + f" The other recipes (the pretrained base of `acot pretrain`, the official "
+                f"frozen-LLM fine-tuning, everything trainable) are compared by `acot grid finetune`; its numbers "
+                f"({research}) were not found, so this report cannot say whether one of them wins.", ""]
+    numbers = read_json(research)
+    base_min = 0.0
+    if base_budget.is_file():
+        b = read_json(base_budget)
+        base_min = (b.get("collect_s", 0.0) + b.get("train_s", 0.0)) / 60
+    seeds = numbers.get("seeds", [])
+    lines = [*head, f"`acot grid finetune` ({research}; seeds {seeds}, {numbers.get('configs')} paired episode "
+             "configurations) compares the recipes on the same data, steps and episodes:", "",
+             "| model | start | LLM | overall [95% CI] | vs baseline, paired [95% CI] | cost per model (min) |",
+             "|---|---|---|---|---|---|"]  # fmt: skip
+    winners = []
+    for row in numbers["rows"]:
+        cost = row["train_min"] + row["eval_min"] + (base_min if row["init"] == "base" else 0.0)
+        versus = row.get("vs_baseline")
+        lines.append(f"| {row['model']} | {row['init']} | {'frozen' if row['frozen_llm'] else 'trained'} | "
+                     f"{100 * row['overall']['mean']:.1f}% | {_pct_ci(versus) if versus else '-'} | "
+                     f"{cost:.0f}{f' (base {base_min:.0f})' if row['init'] == 'base' else ''} |")  # fmt: skip
+        if versus and versus["ci95"][0] > 0:
+            winners.append((row, cost))
+    lines.append("")
+    if not winners:
+        lines.append("**No ACoT recipe beats the baseline** at the same start and recipe: every paired interval "
+                     "includes zero or lies below it.")  # fmt: skip
+    for row, cost in winners:
+        fits = "fits" if cost <= budget_min else "does not fit"
+        lines.append(f"**{row['model']} from {row['init']}** beats the baseline: paired difference "
+                     f"{_pct_ci(row['vs_baseline'])} points, at {cost:.0f} min per model, which {fits} the "
+                     f"{budget_min:.0f}-minute budget.")  # fmt: skip
+    return [*lines, ""]
 
 
 def plot_curves(runs: dict[str, Path], path: Path) -> None:
@@ -226,7 +278,8 @@ def quickstart(cfg: QuickstartConfig, progress: bool = True) -> dict:
         *(f"| {m}: train / eval | {r['timing']['train_s']:.0f} s / {r['timing']['eval_s']:.0f} s |"
           for m, r in results.items()),
         f"| total | {timing['total_s']:.0f} s |", "",
-        *(f"- {m}: [evaluation report]({Cell(m, m, cfg.seed).folder}/eval/report.md)" for m in cfg.models),
+        *(f"- {m}: [evaluation report]({Cell(m, m, cfg.seed).folder}/eval/report.md)" for m in cfg.models), "",
+        *recipe_section(Path(cfg.research), Path(cfg.base_budget), cfg.budget_min, timing["total_s"] / 60),
     ]  # fmt: skip
     (root / "report.md").write_text("\n".join(lines) + "\n")
     (root / "results.json").write_text(json.dumps({"results": results, "timing": timing}, indent=2))
