@@ -69,12 +69,22 @@ def test_the_report_says_which_recipe_wins_and_its_cost(tmp_path):
     assert "**No ACoT recipe beats the baseline**" in "\n".join(recipe_section(grid, base, 60.0, 49.0))
 
 
-def test_quickstart_resumes_without_recomputing(short_run):
+def test_quickstart_resumes_without_recomputing(short_run, monkeypatch):
+    import acot.eval.rollout
+    import acot.sim.collect
+    import acot.training.train
+
     cfg, first = short_run
+    monkeypatch.setattr(acot.training.train, "train", lambda *a, **k: pytest.fail("trained a finished cell"))
+    monkeypatch.setattr(acot.eval.rollout, "evaluate", lambda *a, **k: pytest.fail("evaluated a finished cell"))
+    monkeypatch.setattr(acot.sim.collect, "collect", lambda *a, **k: pytest.fail("collected again"))
     again = quickstart(cfg, progress=False)
     assert again["table"] == first["table"]
+    # The report keeps the wall-clock of the run that did the work, not the rerun's seconds.
+    assert again["timing"] == first["timing"] and again["timing"]["collect_s"] > 0
     for model in cfg.models:
-        assert again["results"][model]["timing"]["train_s"] < 5  # finished cells are read back
+        assert again["results"][model]["timing"] == first["results"][model]["timing"]
+        assert first["results"][model]["timing"]["train_s"] > 0
 
 
 def test_ablate_reuses_cells_and_prints_tables(short_run, tmp_path):

@@ -173,12 +173,12 @@ def test_a_measured_noise_scale_reaches_the_noisy_truth_model_only():
 def test_an_interrupted_base_training_keeps_the_collection_budget(tmp_path, monkeypatch):
     """The collection's wall-clock is measured once (a resumed run finds the data): it must be on disk before
     training starts, or a training killed mid-way loses it for good."""
-    import acot.research
+    import acot.experiments
 
     def interrupted(*args, **kwargs):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(acot.research, "train_cell", interrupted)
+    monkeypatch.setattr(acot.experiments, "train_cell", interrupted)
     cfg = PretrainConfig(out=str(tmp_path), tasks=("handle-press-v3",), demos=1, steps=2, batch_size=4,
                          warmup_steps=1, workers=0)  # fmt: skip
     with pytest.raises(KeyboardInterrupt):

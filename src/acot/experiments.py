@@ -19,6 +19,7 @@ from pathlib import Path
 from acot.eval.report import success_table
 from acot.eval.rollout import EvalConfig, evaluate_cached
 from acot.eval.stats import mean_interval
+from acot.files import read_json, write_json
 from acot.sim import metaworld as mw
 from acot.training.train import TRAIN_PRESETS, TrainConfig
 
@@ -97,6 +98,21 @@ def ensure_dataset(root: Path, tasks: tuple[str, ...], episodes: int, workers: i
     return root
 
 
+def timed_dataset(root: Path, tasks: tuple[str, ...], episodes: int, workers: int, timing_file: Path,
+                  progress: bool) -> tuple[Path, dict]:  # fmt: skip
+    """ensure_dataset, recording the wall-clock of the collection that wrote ROOT as TIMING_FILE's "collect_s" (a
+    dataset already there adds nothing) -> (dataset root, the timing now in the file)."""
+    timing = read_json(timing_file) if timing_file.is_file() else {}
+    had = (root / "meta" / "info.json").is_file()
+    start = time.perf_counter()
+    data = ensure_dataset(root, tasks, episodes, workers, progress)
+    if not had:
+        timing["collect_s"] = time.perf_counter() - start
+        timing_file.parent.mkdir(parents=True, exist_ok=True)
+        write_json(timing_file, timing)
+    return data, timing
+
+
 def finished(checkpoint: Path | None, steps: int) -> bool:
     """Whether CHECKPOINT (a run's latest) is the final one of a STEPS-step training."""
     return checkpoint is not None and checkpoint.name == f"step_{steps:06d}"
@@ -139,18 +155,43 @@ def eval_config(tasks: tuple[str, ...], budget: Budget, seed: int, perturb: str 
                       workers=budget.workers, perturb=perturb, seed=seed, videos=budget.videos)  # fmt: skip
 
 
-def eval_cell(ckpt: Path, out: Path, tasks: tuple[str, ...], budget: Budget, seed: int, progress: bool) -> dict:
-    return evaluate_cached(str(ckpt), eval_config(tasks, budget, seed), out / "eval", progress)["summary"]
+def timed_train(cell: Cell, data: Path, out: Path, budget: Budget, timing_file: Path,
+                progress: bool) -> tuple[Path, dict]:  # fmt: skip
+    """train_cell, adding this session's training wall-clock to TIMING_FILE's "train_s" (summed over the sessions
+    that trained it; a finished training adds nothing) -> (final checkpoint, the timing now in the file)."""
+    from acot.training.checkpoint import latest_checkpoint
+
+    timing = read_json(timing_file) if timing_file.is_file() else {}
+    last = latest_checkpoint(out / "train")
+    start = time.perf_counter()
+    ckpt = train_cell(cell, data, out, budget, progress)
+    if last != ckpt:  # trained in this session
+        timing["train_s"] = timing.get("train_s", 0.0) + time.perf_counter() - start
+        timing_file.parent.mkdir(parents=True, exist_ok=True)
+        write_json(timing_file, timing)
+    return ckpt, timing
+
+
+def timed_cell(cell: Cell, data: Path, out: Path, budget: Budget, ev: EvalConfig,
+               progress: bool) -> tuple[Path, dict, dict]:  # fmt: skip
+    """Train (or resume) and evaluate (or read back) one cell. OUT/timing.json keeps its measured wall-clock, so a
+    rerun reports the run that did the work: "train_s" as in timed_train, "eval_s" of the evaluation that wrote
+    OUT/eval/results.json. -> (final checkpoint, the evaluation's results, timing)."""
+    timing_file = out / "timing.json"
+    ckpt, timing = timed_train(cell, data, out, budget, timing_file, progress)
+    had_eval = (out / "eval" / "results.json").is_file()
+    start = time.perf_counter()
+    results = evaluate_cached(str(ckpt), ev, out / "eval", progress)
+    if not had_eval:
+        timing["eval_s"] = time.perf_counter() - start
+        write_json(timing_file, timing)
+    return ckpt, results, timing
 
 
 def run_cell(cell: Cell, data: Path, root: Path, tasks: tuple[str, ...], budget: Budget, progress: bool) -> dict:
-    out = root / cell.folder
-    start = time.perf_counter()
-    ckpt = train_cell(cell, data, out, budget, progress)
-    trained = time.perf_counter()
-    summary = eval_cell(ckpt, out, tasks, budget, cell.seed, progress)
-    timing = {"train_s": trained - start, "eval_s": time.perf_counter() - trained}
-    return {"cell": dataclasses.asdict(cell), "checkpoint": str(ckpt), "summary": summary, "timing": timing}
+    ev = eval_config(tasks, budget, cell.seed)
+    ckpt, results, timing = timed_cell(cell, data, root / cell.folder, budget, ev, progress)
+    return {"cell": dataclasses.asdict(cell), "checkpoint": str(ckpt), "summary": results["summary"], "timing": timing}
 
 
 # ------------------------------------------------------------------------------------------------ quickstart
@@ -176,15 +217,17 @@ def recipe_section(research: Path, base_budget: Path, budget_min: float, run_min
     """The report's answer to "which recipe wins, and at what cost": every row of `acot grid finetune`'s numbers
     (RESEARCH) with its paired difference to the baseline and its wall-clock (a base row adds the base's
     measured pretraining, BASE_BUDGET), and the verdict; without those numbers, where to get them."""
-    from acot.files import read_json
-
     head = ["## Which recipe wins", "",
             f"This run trains both models from scratch: that recipe fits the quickstart's {budget_min:.0f}-minute "
             f"budget on 2 cores (this run: {run_min:.0f} min)."]  # fmt: skip
     if not research.is_file():
-        return [*head[:-1], head[-1] + f" The other recipes (the pretrained base of `acot pretrain`, the official "
-                f"frozen-LLM fine-tuning, everything trainable) are compared by `acot grid finetune`; its numbers "
-                f"({research}) were not found, so this report cannot say whether one of them wins.", ""]
+        return [
+            *head[:-1],
+            head[-1] + f" The other recipes (the pretrained base of `acot pretrain`, the official "
+            f"frozen-LLM fine-tuning, everything trainable) are compared by `acot grid finetune`; its numbers "
+            f"({research}) were not found, so this report cannot say whether one of them wins.",
+            "",
+        ]
     numbers = read_json(research)
     base_min = 0.0
     if base_budget.is_file():
@@ -256,16 +299,17 @@ def comparison_table(results: dict[str, dict], tasks: tuple[str, ...]) -> str:
 def quickstart(cfg: QuickstartConfig, progress: bool = True) -> dict:
     root = Path(cfg.out)
     root.mkdir(parents=True, exist_ok=True)
-    timing, start = {}, time.perf_counter()
-    data = ensure_dataset(root / "data", cfg.tasks, cfg.demos, cfg.budget.workers, progress)
-    timing["collect_s"] = time.perf_counter() - start
+    data, timing = timed_dataset(root / "data", cfg.tasks, cfg.demos, cfg.budget.workers, root / "timing.json",
+                                 progress)  # fmt: skip
     results = {}
     for model in cfg.models:
         results[model] = run_cell(Cell(model, model, cfg.seed), data, root, cfg.tasks, cfg.budget, progress)
         print(success_table(results[model]["summary"], title=model))
     curves = root / "training_curves.png"
     plot_curves({m: root / Cell(m, m, cfg.seed).folder / "train" / "metrics.jsonl" for m in cfg.models}, curves)
-    timing["total_s"] = time.perf_counter() - start
+    # The stages' wall-clock as measured by the runs that did them (a rerun of a finished quickstart reads it back).
+    timing["total_s"] = timing.get("collect_s", 0.0) + sum(r["timing"].get("train_s", 0.0) + r["timing"].get(
+        "eval_s", 0.0) for r in results.values())  # fmt: skip
     table = comparison_table(results, cfg.tasks)
     lines = [
         "# Quickstart: tiny pi0.5 vs tiny ACoT-VLA on Meta-World", "",
@@ -274,10 +318,10 @@ def quickstart(cfg: QuickstartConfig, progress: bool = True) -> dict:
         f"{cfg.budget.eval_episodes} evaluation episodes per task on configurations unseen in training, "
         f"replanning every {cfg.budget.replan} steps. Success rates with Wilson 95% intervals.", "",
         table, "![training curves](training_curves.png)", "",
-        "| stage | wall-clock |", "|---|---|", f"| collect + stats | {timing['collect_s']:.0f} s |",
+        "| stage | wall-clock |", "|---|---|", f"| collect + stats | {timing.get('collect_s', float('nan')):.0f} s |",
         *(f"| {m}: train / eval | {r['timing']['train_s']:.0f} s / {r['timing']['eval_s']:.0f} s |"
           for m, r in results.items()),
-        f"| total | {timing['total_s']:.0f} s |", "",
+        f"| total (the stages' sum) | {timing['total_s']:.0f} s |", "",
         *(f"- {m}: [evaluation report]({Cell(m, m, cfg.seed).folder}/eval/report.md)" for m in cfg.models), "",
         *recipe_section(Path(cfg.research), Path(cfg.base_budget), cfg.budget_min, timing["total_s"] / 60),
     ]  # fmt: skip

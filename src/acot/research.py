@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
@@ -27,10 +26,19 @@ from typing import Literal
 import numpy as np
 
 from acot.config import PRESETS, make_config
-from acot.eval.rollout import evaluate_cached
 from acot.eval.stats import mcnemar_exact, mean_interval, paired_bootstrap
-from acot.experiments import Budget, Cell, ensure_dataset, eval_config, finished, train_cell
-from acot.files import read_json, write_json
+from acot.experiments import (
+    Budget,
+    Cell,
+    ensure_dataset,
+    eval_config,
+    finished,
+    timed_cell,
+    timed_dataset,
+    timed_train,
+    train_cell,
+)
+from acot.files import write_json
 from acot.sim import metaworld as mw
 
 # Evaluation tasks never seen in pretraining: the quickstart's and the MT10 set (sim/metaworld.py).
@@ -93,20 +101,15 @@ def pretrain(cfg: PretrainConfig, progress: bool = True) -> dict:
     root = Path(cfg.out)
     root.mkdir(parents=True, exist_ok=True)
     budget_file = root / "budget.json"
-    timing = read_json(budget_file) if budget_file.is_file() else {}
     tasks = cfg.tasks or pretrain_tasks()
-    had_data = (root / "data" / "meta" / "info.json").is_file()
-    start = time.perf_counter()
-    data = ensure_dataset(root / "data", tasks, cfg.demos, cfg.workers, progress)
+    data, timing = timed_dataset(root / "data", tasks, cfg.demos, cfg.workers, budget_file, progress)
     frames = len(LeRobotDataset(data))
-    if not had_data:
-        timing["collect_s"] = time.perf_counter() - start
     timing |= {"tasks": list(tasks), "demos_per_task": cfg.demos, "frames": frames}
     if timing.get("collect_s"):
         timing["collect_frames_per_s"] = frames / timing["collect_s"]
     write_json(budget_file, timing)  # now: an interrupted training must not lose it
     budget = Budget(steps=cfg.steps, batch_size=cfg.batch_size, peak_lr=cfg.peak_lr, warmup_steps=cfg.warmup_steps)
-    ckpt, timing = _timed_train(Cell("base", cfg.model, cfg.seed), data, root, budget, budget_file, progress)
+    ckpt, timing = timed_train(Cell("base", cfg.model, cfg.seed), data, root, budget, budget_file, progress)
     timing |= {"steps": cfg.steps, "batch_size": cfg.batch_size, "checkpoint": str(ckpt),
                "train_samples_per_s": _metrics_rate(root / "train" / "metrics.jsonl")}  # fmt: skip
     write_json(budget_file, timing)
@@ -197,36 +200,13 @@ def grid_cell(cfg: GridConfig, model: str, init: str, recipe: str, seed: int, ba
     return Cell(name, model, seed, init_from=base if init == "base" else "", freeze_llm=frozen, ref_noise_std=noise)
 
 
-def _timed_train(cell: Cell, data: Path, out: Path, budget: Budget, timing_file: Path,
-                 progress: bool) -> tuple[Path, dict]:  # fmt: skip
-    """train_cell, adding this session's training wall-clock to TIMING_FILE's "train_s" (summed over the sessions
-    that trained it) -> (final checkpoint, the timing now in the file)."""
-    from acot.training.checkpoint import latest_checkpoint
-
-    timing = read_json(timing_file) if timing_file.is_file() else {}
-    last = latest_checkpoint(out / "train")
-    start = time.perf_counter()
-    ckpt = train_cell(cell, data, out, budget, progress)
-    if last != ckpt:  # trained in this session
-        timing["train_s"] = timing.get("train_s", 0.0) + time.perf_counter() - start
-        timing_file.parent.mkdir(parents=True, exist_ok=True)
-        write_json(timing_file, timing)
-    return ckpt, timing
-
-
 def run_grid_cell(cell: Cell, data: Path, out: Path, cfg: GridConfig, heldout: Path | None, progress: bool) -> dict:
     """Train, evaluate and (with HELDOUT) measure one cell; -> {"outcomes": {(task, episode): success}, ...}."""
     from acot.eval.offline import action_errors
 
-    timing_file = out / "timing.json"
-    ckpt, timing = _timed_train(cell, data, out, cfg.budget, timing_file, progress)
-    start = time.perf_counter()
-    had_eval = (out / "eval" / "results.json").is_file()
-    episodes = evaluate_cached(str(ckpt), eval_config(cfg.tasks, cfg.budget, cell.seed), out / "eval",
-                               progress)["episodes"]  # fmt: skip
-    if not had_eval:
-        timing["eval_s"] = time.perf_counter() - start
-        write_json(timing_file, timing)
+    ckpt, evaluation, timing = timed_cell(cell, data, out, cfg.budget, eval_config(cfg.tasks, cfg.budget, cell.seed),
+                                          progress)  # fmt: skip
+    episodes = evaluation["episodes"]
     result = {"cell": cell.folder, "checkpoint": str(ckpt), "timing": timing,
               "outcomes": {(e["task"], e["episode"]): bool(e["success"]) for e in episodes}}  # fmt: skip
     if heldout is not None:
