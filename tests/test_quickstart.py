@@ -59,8 +59,8 @@ def test_the_report_says_which_recipe_wins_and_its_cost(tmp_path):
             grid_row("pi05", "base", 0.6, None), grid_row("acot", "base", 0.75, (0.15, 0.05, 0.25))]  # fmt: skip
     write_json(grid, {"rows": rows, "seeds": [0], "configs": 150})
     text = "\n".join(recipe_section(grid, base, 60.0, 49.0))
-    assert "| acot | base | frozen | 75.0% | +15.0 [+5.0, +25.0] | 125 (base 100) |" in text
-    assert "| acot | scratch | frozen | 52.0% | +2.0 [-5.0, +9.0] | 25 |" in text
+    assert "| acot | base | frozen | 75.0 [65.0, 85.0] | +15.0 [+5.0, +25.0] | 125 (base 100) |" in text
+    assert "| acot | scratch | frozen | 52.0 [42.0, 62.0] | +2.0 [-5.0, +9.0] | 25 |" in text
     # Only the paired interval above zero wins; its cost counts the base's pretraining.
     assert "**acot from base** beats the baseline" in text and "does not fit the 60-minute budget" in text
     assert "acot from scratch** beats" not in text

@@ -208,9 +208,10 @@ class QuickstartConfig:
     budget_min: float = 60.0  # the quickstart's wall-clock budget on 2 cores
 
 
-def _pct_ci(stat: dict) -> str:
+def _pct_ci(stat: dict, sign: str = "+") -> str:
+    """{"mean", "ci95"} as percent points: "+1.0 [-2.0, +4.0]" (sign="" for rates: "51.0 [48.0, 54.0]")."""
     lo, hi = stat["ci95"]
-    return f"{100 * stat['mean']:+.1f} [{100 * lo:+.1f}, {100 * hi:+.1f}]"
+    return f"{100 * stat['mean']:{sign}.1f} [{100 * lo:{sign}.1f}, {100 * hi:{sign}.1f}]"
 
 
 def recipe_section(research: Path, base_budget: Path, budget_min: float, run_min: float) -> list[str]:
@@ -236,14 +237,14 @@ def recipe_section(research: Path, base_budget: Path, budget_min: float, run_min
     seeds = numbers.get("seeds", [])
     lines = [*head, f"`acot grid finetune` ({research}; seeds {seeds}, {numbers.get('configs')} paired episode "
              "configurations) compares the recipes on the same data, steps and episodes:", "",
-             "| model | start | LLM | overall [95% CI] | vs baseline, paired [95% CI] | cost per model (min) |",
+             "| model | start | LLM | overall (%) [95% CI] | vs baseline, paired [95% CI] | cost per model (min) |",
              "|---|---|---|---|---|---|"]  # fmt: skip
     winners = []
     for row in numbers["rows"]:
         cost = row["train_min"] + row["eval_min"] + (base_min if row["init"] == "base" else 0.0)
         versus = row.get("vs_baseline")
         lines.append(f"| {row['model']} | {row['init']} | {'frozen' if row['frozen_llm'] else 'trained'} | "
-                     f"{100 * row['overall']['mean']:.1f}% | {_pct_ci(versus) if versus else '-'} | "
+                     f"{_pct_ci(row['overall'], sign='')} | {_pct_ci(versus) if versus else '-'} | "
                      f"{cost:.0f}{f' (base {base_min:.0f})' if row['init'] == 'base' else ''} |")  # fmt: skip
         if versus and versus["ci95"][0] > 0:
             winners.append((row, cost))
