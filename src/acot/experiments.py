@@ -208,10 +208,11 @@ class QuickstartConfig:
     budget_min: float = 60.0  # the quickstart's wall-clock budget on 2 cores
 
 
-def _pct_ci(stat: dict, sign: str = "+") -> str:
-    """{"mean", "ci95"} as percent points: "+1.0 [-2.0, +4.0]" (sign="" for rates: "51.0 [48.0, 54.0]")."""
+def pct_interval(stat: dict, signed: bool = False) -> str:
+    """{"mean", "ci95"} in percent: "51.0 [48.0, 54.0]"; signed (differences): "+1.0 [-2.0, +4.0]"."""
+    f = "+.1f" if signed else ".1f"
     lo, hi = stat["ci95"]
-    return f"{100 * stat['mean']:{sign}.1f} [{100 * lo:{sign}.1f}, {100 * hi:{sign}.1f}]"
+    return f"{100 * stat['mean']:{f}} [{100 * lo:{f}}, {100 * hi:{f}}]"
 
 
 def recipe_section(research: Path, base_budget: Path, budget_min: float, run_min: float) -> list[str]:
@@ -244,7 +245,7 @@ def recipe_section(research: Path, base_budget: Path, budget_min: float, run_min
         cost = row["train_min"] + row["eval_min"] + (base_min if row["init"] == "base" else 0.0)
         versus = row.get("vs_baseline")
         lines.append(f"| {row['model']} | {row['init']} | {'frozen' if row['frozen_llm'] else 'trained'} | "
-                     f"{_pct_ci(row['overall'], sign='')} | {_pct_ci(versus) if versus else '-'} | "
+                     f"{pct_interval(row['overall'])} | {pct_interval(versus, signed=True) if versus else '-'} | "
                      f"{cost:.0f}{f' (base {base_min:.0f})' if row['init'] == 'base' else ''} |")  # fmt: skip
         if versus and versus["ci95"][0] > 0:
             winners.append((row, cost))
@@ -254,9 +255,9 @@ def recipe_section(research: Path, base_budget: Path, budget_min: float, run_min
                      "includes zero or lies below it.")  # fmt: skip
     for row, cost in winners:
         fits = "fits" if cost <= budget_min else "does not fit"
-        lines.append(f"**{row['model']} from {row['init']}** beats the baseline: paired difference "
-                     f"{_pct_ci(row['vs_baseline'])} points, at {cost:.0f} min per model, which {fits} the "
-                     f"{budget_min:.0f}-minute budget.")  # fmt: skip
+        diff = pct_interval(row["vs_baseline"], signed=True)
+        lines.append(f"**{row['model']} from {row['init']}** beats the baseline: paired difference {diff} points, "
+                     f"at {cost:.0f} min per model, which {fits} the {budget_min:.0f}-minute budget.")  # fmt: skip
     return [*lines, ""]
 
 

@@ -33,6 +33,7 @@ from acot.experiments import (
     ensure_dataset,
     eval_config,
     finished,
+    pct_interval,
     timed_cell,
     timed_dataset,
     timed_train,
@@ -229,16 +230,6 @@ def _pct(x: float) -> str:
     return f"{100 * x:.1f}"
 
 
-def _interval(stat: dict) -> str:
-    lo, hi = stat["ci95"]
-    return f"{_pct(stat['mean'])} [{_pct(lo)}, {_pct(hi)}]"
-
-
-def _signed(stat: dict) -> str:
-    lo, hi = stat["ci95"]
-    return f"{100 * stat['mean']:+.1f} [{100 * lo:+.1f}, {100 * hi:+.1f}]"
-
-
 def _llm(model: str, recipe: str) -> str:
     return "frozen" if frozen_llm(model, recipe) else "trained"
 
@@ -267,12 +258,13 @@ def grid_tables(cfg: GridConfig, results: dict[tuple[str, str, str], list[dict]]
         row = {"model": model, "init": init, "recipe": recipe, "frozen_llm": frozen_llm(model, recipe),
                "per_task": dict(zip(cfg.tasks, per_task, strict=True)), "overall": paired_bootstrap(m, **boot),
                "train_min": _mean_timing(runs, "train_s"), "eval_min": _mean_timing(runs, "eval_s")}  # fmt: skip
-        cells = [model, init, _llm(model, recipe), *map(_pct, per_task), _interval(row["overall"])]
+        cells = [model, init, _llm(model, recipe), *map(_pct, per_task), pct_interval(row["overall"])]
         baseline = mats.get((cfg.baseline, init, recipe))
         if model != cfg.baseline and baseline is not None:
             row["vs_baseline"], row["mcnemar"] = paired_bootstrap(m, baseline, **boot), mcnemar_exact(m, baseline)
             mc = row["mcnemar"]
-            cells += [_signed(row["vs_baseline"]), f"{mc['a_only']} / {mc['b_only']}", f"{mc['p']:.3g}"]
+            diff = pct_interval(row["vs_baseline"], signed=True)
+            cells += [diff, f"{mc['a_only']} / {mc['b_only']}", f"{mc['p']:.3g}"]
         else:
             cells += ["-", "-", "-"]
         cells.append(f"{row['train_min']:.1f} / {row['eval_min']:.1f}")
@@ -286,7 +278,7 @@ def grid_tables(cfg: GridConfig, results: dict[tuple[str, str, str], list[dict]]
         for model, recipe in pairs:
             stat = paired_bootstrap(mats[(model, "base", recipe)], mats[(model, "scratch", recipe)], **boot)
             numbers["base_effect"].append({"model": model, "recipe": recipe, "difference": stat})
-            text.append(f"| {model} | {_llm(model, recipe)} | {_signed(stat)} |")
+            text.append(f"| {model} | {_llm(model, recipe)} | {pct_interval(stat, signed=True)} |")
         text.append("")
     measured = {row: runs for row, runs in results.items() if all("action_errors" in r for r in runs)}
     if measured:
