@@ -24,6 +24,7 @@ from acot.research import (
     resolve_base,
 )
 from acot.sim import metaworld as mw
+from acot.training.checkpoint import training_seconds
 
 TINY = Budget(steps=2, batch_size=4, warmup_steps=1, eval_episodes=2, max_steps=8, workers=1, videos=0)
 
@@ -53,6 +54,7 @@ def test_base_is_an_ordinary_checkpoint_with_a_measured_budget(base):
     assert saved["frames"] > 0 and saved["collect_s"] > 0 and saved["train_s"] > 0 and saved["steps"] == 2
     assert saved["tasks"] == ["handle-press-v3", "reach-wall-v3"] and saved["collect_frames_per_s"] > 0
     assert json.loads((ckpt / "config.json").read_text())["train"]["model"] == "pi05"
+    assert saved["train_s"] == training_seconds(ckpt)  # the checkpoint's own clock, kept over stopped sessions
     # A rerun reads the finished stages back (nothing is recollected or retrained).
     again = pretrain(PretrainConfig(out=str(out), tasks=tuple(saved["tasks"]), demos=1, steps=2, batch_size=4,
                                     warmup_steps=1, workers=0), progress=False)  # fmt: skip

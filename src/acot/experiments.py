@@ -157,16 +157,20 @@ def eval_config(tasks: tuple[str, ...], budget: Budget, seed: int, perturb: str 
 
 def timed_train(cell: Cell, data: Path, out: Path, budget: Budget, timing_file: Path,
                 progress: bool) -> tuple[Path, dict]:  # fmt: skip
-    """train_cell, adding this session's training wall-clock to TIMING_FILE's "train_s" (summed over the sessions
-    that trained it; a finished training adds nothing) -> (final checkpoint, the timing now in the file)."""
-    from acot.training.checkpoint import latest_checkpoint
+    """train_cell, recording the training wall-clock as TIMING_FILE's "train_s" (a finished training adds nothing)
+    -> (final checkpoint, the timing now in the file). The final checkpoint's own record is used: it sums every
+    session up to its last checkpoint, so a session stopped mid-way still counts up to there. Checkpoints from
+    before that record existed fall back to adding this session's wall-clock to the file's."""
+    from acot.training.checkpoint import latest_checkpoint, training_seconds
 
     timing = read_json(timing_file) if timing_file.is_file() else {}
     last = latest_checkpoint(out / "train")
     start = time.perf_counter()
     ckpt = train_cell(cell, data, out, budget, progress)
     if last != ckpt:  # trained in this session
-        timing["train_s"] = timing.get("train_s", 0.0) + time.perf_counter() - start
+        recorded = training_seconds(ckpt)
+        elapsed = timing.get("train_s", 0.0) + time.perf_counter() - start
+        timing["train_s"] = elapsed if recorded is None else recorded
         timing_file.parent.mkdir(parents=True, exist_ok=True)
         write_json(timing_file, timing)
     return ckpt, timing

@@ -10,7 +10,13 @@ from acot.config import ModelConfig, make_config
 from acot.data.dataset import DataConfig
 from acot.models import ACoTPolicy
 from acot.training import checkpoint as ckpt_mod
-from acot.training.checkpoint import CheckpointError, latest_checkpoint, list_checkpoints, load_weights
+from acot.training.checkpoint import (
+    CheckpointError,
+    latest_checkpoint,
+    list_checkpoints,
+    load_weights,
+    training_seconds,
+)
 from acot.training.train import TrainConfig, train
 from tests.data.helpers import write_dataset
 
@@ -74,6 +80,16 @@ def test_resume_matches_an_uninterrupted_run(dataset, tmp_path):
     resumed = train(config(dataset, tmp_path / "split", resume=True), progress=False)["losses"]
     assert len(resumed) == 10
     torch.testing.assert_close(torch.tensor(first["losses"][:10] + resumed), torch.tensor(full), rtol=1e-4, atol=1e-5)
+    # Each checkpoint records the training wall-clock up to it; the resumed session adds to the first's.
+    at_10, at_20 = training_seconds(tmp_path / "split/step_000010"), training_seconds(tmp_path / "split/step_000020")
+    assert 0 < at_10 < at_20
+    # A checkpoint without that record (older ones) gives checkpoints that do not claim one.
+    state_file = tmp_path / "split/step_000010/train_state.json"
+    state = json.loads(state_file.read_text())
+    state_file.write_text(json.dumps({k: v for k, v in state.items() if k != "train_s"}))
+    shutil.rmtree(tmp_path / "split/step_000020")
+    train(config(dataset, tmp_path / "split", resume=True), progress=False)
+    assert training_seconds(tmp_path / "split/step_000020") is None
 
 
 def test_existing_run_is_not_overwritten(dataset, tmp_path):

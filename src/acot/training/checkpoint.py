@@ -66,8 +66,10 @@ def save_checkpoint(
     config: dict,
     norm_stats: dict,
     keep: int | None = None,
+    train_s: float | None = None,
 ) -> Path:
-    """model / ema: full state dicts; optimizer / scheduler: their `state_dict()` (integer parameter ids)."""
+    """model / ema: full state dicts; optimizer / scheduler: their `state_dict()` (integer parameter ids);
+    train_s: the wall-clock spent training up to STEP, over every session that trained it (None: not known)."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     final = out_dir / f"step_{step:06d}"
@@ -81,6 +83,8 @@ def save_checkpoint(
             rng["torch_cuda"] = torch.cuda.get_rng_state()
         save_file({**opt_tensors, **{f"rng.{k}": v for k, v in rng.items()}}, tmp / "optimizer.safetensors")
         state = {"step": step, "scheduler": scheduler, "optimizer": opt_meta}
+        if train_s is not None:
+            state["train_s"] = float(train_s)
         (tmp / "train_state.json").write_text(json.dumps(state))
         (tmp / "config.json").write_text(json.dumps(config, indent=2))
         (tmp / "norm_stats.json").write_text(json.dumps(norm_stats, indent=2))
@@ -134,6 +138,12 @@ def check_state_fits(own: dict[str, torch.Tensor], tensors: dict[str, torch.Tens
         )
 
 
+def training_seconds(path: str | Path) -> float | None:
+    """The training wall-clock a checkpoint records up to its step (None: older checkpoints did not record it)."""
+    value = json.loads((check_checkpoint(path) / "train_state.json").read_text()).get("train_s")
+    return None if value is None else float(value)
+
+
 def resolve_policy_path(path: str | Path) -> Path:
     """A step folder or exported policy as given; a run folder (holding step_* folders) -> its latest step."""
     path = Path(path)
@@ -165,7 +175,8 @@ def load_weights(path: str | Path, model: torch.nn.Module, which: str = "ema") -
 
 
 def load_training_state(path: str | Path) -> dict:
-    """-> {"step", "model", "ema", "optimizer", "scheduler"} state dicts, and restores the RNG."""
+    """-> {"step", "model", "ema", "optimizer", "scheduler"} state dicts and "train_s" (the training wall-clock up to
+    it, None when the checkpoint does not record it), and restores the RNG."""
     path = check_checkpoint(path)
     state = json.loads((path / "train_state.json").read_text())
     blob = load_file(path / "optimizer.safetensors")
@@ -180,4 +191,5 @@ def load_training_state(path: str | Path) -> dict:
         "ema": load_file(path / "ema.safetensors"),
         "optimizer": optimizer,
         "scheduler": state["scheduler"],
+        "train_s": state.get("train_s"),
     }

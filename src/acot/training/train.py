@@ -187,6 +187,7 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
     Under torchrun (WORLD_SIZE > 1) each rank takes its slice of every global batch (and of its noise and
     times), gradients are averaged by DDP, and rank 0 alone writes checkpoints and metrics.
     """
+    clock = time.perf_counter()  # this session's training wall-clock, setup included
     rank, world = init_distributed()
     if cfg.batch_size % world:
         raise ValueError(f"batch_size={cfg.batch_size} is not divisible by the {world} processes")
@@ -234,13 +235,13 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
     )
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lr_lambda(cfg))
     ema = {k: v.detach().clone() for k, v in policy.state_dict().items()}
-    start = 0
+    start, before_s = 0, 0.0  # before_s: the wall-clock of the sessions before this one (None: not recorded)
     if resume_from is not None:
         state = load_training_state(resume_from)
         check_state_fits(policy.state_dict(), state["model"], str(resume_from / "model.safetensors"))
         ema = layout.load(state, optimizer)
         scheduler.load_state_dict(state["scheduler"])
-        start = state["step"]
+        start, before_s = state["step"], state["train_s"]
     config_json = {"model": policy.cfg.to_dict(), "train": dataclasses.asdict(cfg), "inputs": inputs_spec(dataset)}
     out_dir.mkdir(parents=True, exist_ok=True)
     local = cfg.batch_size // world
@@ -310,8 +311,10 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
             model_state, ema_state = layout.model_state(), layout.full(ema)
             opt_state = layout.optimizer_state(optimizer)
             if rank == 0:
+                train_s = None if before_s is None else before_s + time.perf_counter() - clock
                 last = save_checkpoint(out_dir, done, model_state, ema_state, opt_state, scheduler.state_dict(),
-                                       config_json, normalizer.to_json(), keep=cfg.keep_checkpoints)  # fmt: skip
+                                       config_json, normalizer.to_json(), keep=cfg.keep_checkpoints,
+                                       train_s=train_s)  # fmt: skip
     bar.close()
     if metrics is not None:
         metrics.close()
