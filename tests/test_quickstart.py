@@ -67,6 +67,14 @@ def test_the_report_says_which_recipe_wins_and_its_cost(tmp_path):
     rows[3] = grid_row("acot", "base", 0.62, (0.02, -0.01, 0.05))
     write_json(grid, {"rows": rows, "seeds": [0], "configs": 150})
     assert "**No ACoT recipe beats the baseline**" in "\n".join(recipe_section(grid, base, 60.0, 49.0))
+    # Unreadable numbers leave the section out with the reason; the report still comes and the file is untouched.
+    missing = json.dumps({"rows": [{"model": "acot"}], "seeds": [0]})
+    for broken, reason in (('{"rows": [', "not valid JSON"), (missing, "malformed field (KeyError: 'train_min')")):
+        grid.write_text(broken)
+        with pytest.warns(UserWarning, match="recipe section is left out"):
+            text = "\n".join(recipe_section(grid, base, 60.0, 49.0))
+        assert f"({grid}) or of the base ({base}) could not be read" in text and reason in text
+        assert "| acot |" not in text and grid.read_text() == broken
 
 
 def test_quickstart_resumes_without_recomputing(short_run, monkeypatch):

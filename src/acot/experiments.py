@@ -13,6 +13,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import time
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -219,6 +220,22 @@ def pct_interval(stat: dict, signed: bool = False) -> str:
     return f"{100 * stat['mean']:{f}} [{100 * lo:{f}}, {100 * hi:{f}}]"
 
 
+def _recipe_table(numbers: dict, base_min: float) -> tuple[list[str], list[tuple[dict, float]]]:
+    """The recipe section's table rows and its winners (row, cost per model in minutes) from the grid's numbers."""
+    lines = ["| model | start | LLM | overall (%) [95% CI] | vs baseline, paired [95% CI] | cost per model (min) |",
+             "|---|---|---|---|---|---|"]  # fmt: skip
+    winners = []
+    for row in numbers["rows"]:
+        cost = row["train_min"] + row["eval_min"] + (base_min if row["init"] == "base" else 0.0)
+        versus = row.get("vs_baseline")
+        lines.append(f"| {row['model']} | {row['init']} | {'frozen' if row['frozen_llm'] else 'trained'} | "
+                     f"{pct_interval(row['overall'])} | {pct_interval(versus, signed=True) if versus else '-'} | "
+                     f"{cost:.0f}{f' (base {base_min:.0f})' if row['init'] == 'base' else ''} |")  # fmt: skip
+        if versus and versus["ci95"][0] > 0:
+            winners.append((row, cost))
+    return lines, winners
+
+
 def recipe_section(research: Path, base_budget: Path, budget_min: float, run_min: float) -> list[str]:
     """The report's answer to "which recipe wins, and at what cost": every row of `acot grid finetune`'s numbers
     (RESEARCH) with its paired difference to the baseline and its wall-clock (a base row adds the base's
@@ -234,25 +251,22 @@ def recipe_section(research: Path, base_budget: Path, budget_min: float, run_min
             f"({research}) were not found, so this report cannot say whether one of them wins.",
             "",
         ]
-    numbers = read_json(research)
-    base_min = 0.0
-    if base_budget.is_file():
-        b = read_json(base_budget)
-        base_min = (b.get("collect_s", 0.0) + b.get("train_s", 0.0)) / 60
+    try:
+        numbers = read_json(research)
+        base_min = 0.0
+        if base_budget.is_file():
+            b = read_json(base_budget)
+            base_min = (b.get("collect_s", 0.0) + b.get("train_s", 0.0)) / 60
+        table, winners = _recipe_table(numbers, base_min)
+    except (ValueError, KeyError, TypeError, IndexError) as exc:  # the report still comes; the files stay as they are
+        reason = str(exc) if type(exc) is ValueError else f"a missing or malformed field ({type(exc).__name__}: {exc})"
+        warnings.warn(f"the report's recipe section is left out: {reason}", stacklevel=2)
+        return [*head[:-1], head[-1] + f" The numbers of `acot grid finetune` ({research}) or of the base "
+                f"({base_budget}) could not be read: {reason}. Rerun `acot grid finetune`: it reads its finished "
+                "cells back and writes them again.", ""]  # fmt: skip
     seeds = numbers.get("seeds", [])
     lines = [*head, f"`acot grid finetune` ({research}; seeds {seeds}, {numbers.get('configs')} paired episode "
-             "configurations) compares the recipes on the same data, steps and episodes:", "",
-             "| model | start | LLM | overall (%) [95% CI] | vs baseline, paired [95% CI] | cost per model (min) |",
-             "|---|---|---|---|---|---|"]  # fmt: skip
-    winners = []
-    for row in numbers["rows"]:
-        cost = row["train_min"] + row["eval_min"] + (base_min if row["init"] == "base" else 0.0)
-        versus = row.get("vs_baseline")
-        lines.append(f"| {row['model']} | {row['init']} | {'frozen' if row['frozen_llm'] else 'trained'} | "
-                     f"{pct_interval(row['overall'])} | {pct_interval(versus, signed=True) if versus else '-'} | "
-                     f"{cost:.0f}{f' (base {base_min:.0f})' if row['init'] == 'base' else ''} |")  # fmt: skip
-        if versus and versus["ci95"][0] > 0:
-            winners.append((row, cost))
+             "configurations) compares the recipes on the same data, steps and episodes:", "", *table]  # fmt: skip
     lines.append("")
     if not winners:
         lines.append("**No ACoT recipe beats the baseline** at the same start and recipe: every paired interval "
