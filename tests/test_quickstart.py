@@ -13,8 +13,14 @@ from acot.experiments import AblateConfig, Budget, QuickstartConfig, ablate, qui
 def short_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("qs")
     budget = Budget(steps=4, batch_size=4, warmup_steps=1, eval_episodes=1, max_steps=12, workers=1, videos=1)
-    cfg = QuickstartConfig(out=str(out), tasks=("reach-v3", "drawer-close-v3"), demos=1, budget=budget,
-                           research=str(out / "no_grid.json"), base_budget=str(out / "no_base.json"))
+    cfg = QuickstartConfig(
+        out=str(out),
+        tasks=("reach-v3", "drawer-close-v3"),
+        demos=1,
+        budget=budget,
+        research=str(out / "no_grid.json"),
+        base_budget=str(out / "no_base.json"),
+    )
     return cfg, quickstart(cfg, progress=False)
 
 

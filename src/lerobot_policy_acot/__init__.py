@@ -9,9 +9,7 @@ registers the config type "acot"; LeRobot then finds `ACoTPolicy` in modeling_ac
 try:
     import lerobot  # noqa: F401
 except ImportError as exc:
-    raise ImportError(
-        "lerobot_policy_acot needs lerobot: pip install 'acot-vla[lerobot]' (Python >= 3.12)"
-    ) from exc
+    raise ImportError("lerobot_policy_acot needs lerobot: pip install 'acot-vla[lerobot]' (Python >= 3.12)") from exc
 
 from .configuration_acot import ACoTConfig
 from .modeling_acot import ACoTPolicy

@@ -43,12 +43,14 @@ def make_acot_pre_post_processors(
         RenameObservationsProcessorStep(rename_map={}),
         AddBatchDimensionProcessorStep(),
         DeviceProcessorStep(device=config.device),
-        NormalizerProcessorStep(features=features, norm_map=config.normalization_mapping, stats=dataset_stats,
-                                eps=NORM_EPS),  # fmt: skip
+        NormalizerProcessorStep(
+            features=features, norm_map=config.normalization_mapping, stats=dataset_stats, eps=NORM_EPS
+        ),  # fmt: skip
     ]
     output_steps = [
-        UnnormalizerProcessorStep(features=config.output_features, norm_map=config.normalization_mapping,
-                                  stats=dataset_stats, eps=NORM_EPS),  # fmt: skip
+        UnnormalizerProcessorStep(
+            features=config.output_features, norm_map=config.normalization_mapping, stats=dataset_stats, eps=NORM_EPS
+        ),  # fmt: skip
         DeviceProcessorStep(device="cpu"),
     ]
     return make_policy_processor_pipelines(input_steps=input_steps, output_steps=output_steps)

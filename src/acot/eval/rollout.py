@@ -188,6 +188,8 @@ def evaluate_cached(policy: Policy | str, cfg: EvalConfig, out_dir: Path, progre
     differ = [k for k in EPISODE_KEYS if saved.get("config", {}).get(k) != want[k]]
     if differ:
         was = [saved.get("config", {}).get(k) for k in differ]
-        raise ValueError(f"{done} was evaluated with other {differ} ({was} vs {[want[k] for k in differ]}): remove "
-                         "it or choose another output folder")
+        raise ValueError(
+            f"{done} was evaluated with other {differ} ({was} vs {[want[k] for k in differ]}): remove "
+            "it or choose another output folder"
+        )
     return saved
