@@ -55,3 +55,17 @@ def test_invalid_configs_say_what_to_change():
 def test_paper_size_parameter_counts_match_the_paper(preset):
     total = parameter_counts(preset, "paper")["total"] / 1e9
     assert abs(total - PAPER_PARAMS_B[preset]) <= 0.02, f"{preset}: {total:.3f}B vs paper {PAPER_PARAMS_B[preset]}B"
+
+
+def test_train_overrides_reach_the_model_config():
+    """`acot train --max-token-len / --head-horizon / --ref-horizon`: 0 keeps the preset's, a value replaces it
+    (a tiny LIBERO prompt with its state is longer than the tiny size's 96 tokens), a negative one is refused."""
+    from acot.training.train import TrainConfig
+
+    preset = make_config("acot", "tiny")
+    assert TrainConfig().model_config().max_token_len == preset.max_token_len == 96
+    cfg = TrainConfig(max_token_len=160, head_horizon=30, ref_horizon=20).model_config()
+    assert (cfg.max_token_len, cfg.head.horizon, cfg.reference.horizon) == (160, 30, 20)
+    assert cfg.prefix_len == preset.prefix_len + 64
+    with pytest.raises(ValueError, match="max_token_len must be 0"):
+        TrainConfig(max_token_len=-1)

@@ -47,6 +47,9 @@ class TrainConfig:
     head_horizon: int = 0  # 0 = the model preset's (10); the real-robot presets use 30 (absolute joints)
     ref_horizon: int = 0  # 0 = the preset's EAR reference horizon (15); the paper's Table "reference ablation"
     ref_shift: int = 0  # 0 = the preset's EAR reference shift (2)
+    # 0 = the size's prompt length (tiny 96 tokens, pi0 48; paper 200). Longer prompts are cut, and pi0.5's prompt
+    # ends with the state: a tiny LIBERO prompt (instruction + 8-dim state) needs about 160.
+    max_token_len: int = 0
     data: DataConfig = field(default_factory=DataConfig)
     norm_stats: str = ""  # "" = <dataset>/meta/acot_norm_stats.json (written by `acot stats`)
     out_dir: str = "runs/acot"
@@ -88,6 +91,9 @@ class TrainConfig:
         for name in ("steps", "batch_size", "decay_steps", "save_every", "log_every"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"TrainConfig.{name} must be positive, got {getattr(self, name)}")
+        for name in ("head_horizon", "ref_horizon", "ref_shift", "max_token_len"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"TrainConfig.{name} must be 0 (the preset's) or positive, got {getattr(self, name)}")
         if not 0 <= self.ema_decay < 1:
             raise ValueError(f"TrainConfig.ema_decay must be in [0, 1), got {self.ema_decay}")
 
@@ -98,6 +104,8 @@ class TrainConfig:
         ref = {k: v for k, v in (("horizon", self.ref_horizon), ("shift", self.ref_shift)) if v}
         if ref:
             cfg = dataclasses.replace(cfg, reference=dataclasses.replace(cfg.reference, **ref))
+        if self.max_token_len:
+            cfg = dataclasses.replace(cfg, max_token_len=self.max_token_len)
         freeze = cfg.uses_agp if self.freeze_llm is None else self.freeze_llm
         return dataclasses.replace(cfg, freeze_llm=freeze, freeze_llm_embedder=not self.train_llm_embedder)
 
