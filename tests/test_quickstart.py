@@ -64,7 +64,9 @@ def test_the_report_says_which_recipe_wins_and_its_cost(tmp_path):
     rows = [grid_row("pi05", "scratch", 0.5, None), grid_row("acot", "scratch", 0.52, (0.02, -0.05, 0.09)),
             grid_row("pi05", "base", 0.6, None), grid_row("acot", "base", 0.75, (0.15, 0.05, 0.25))]  # fmt: skip
     write_json(grid, {"rows": rows, "seeds": [0], "configs": 150})
+    write_json(grid, {"rows": [*rows, grid_row("pi05", "base", 0.6, None)], "seeds": [0], "configs": 150})
     text = "\n".join(recipe_section(grid, base, 60.0, 49.0))
+    assert text.count("| pi05 | base |") == 1  # pi0.5's one training under both recipes is listed once
     assert "| acot | base | frozen | 75.0 [65.0, 85.0] | +15.0 [+5.0, +25.0] | 125 (base 100) |" in text
     assert "| acot | scratch | frozen | 52.0 [42.0, 62.0] | +2.0 [-5.0, +9.0] | 25 |" in text
     # Only the paired interval above zero wins; its cost counts the base's pretraining.
@@ -75,7 +77,7 @@ def test_the_report_says_which_recipe_wins_and_its_cost(tmp_path):
     assert "**No ACoT recipe beats the baseline**" in "\n".join(recipe_section(grid, base, 60.0, 49.0))
     # Unreadable numbers leave the section out with the reason; the report still comes and the file is untouched.
     missing = json.dumps({"rows": [{"model": "acot"}], "seeds": [0]})
-    for broken, reason in (('{"rows": [', "not valid JSON"), (missing, "malformed field (KeyError: 'train_min')")):
+    for broken, reason in (('{"rows": [', "not valid JSON"), (missing, "malformed field (KeyError: 'init')")):
         grid.write_text(broken)
         with pytest.warns(UserWarning, match="recipe section is left out"):
             text = "\n".join(recipe_section(grid, base, 60.0, 49.0))

@@ -224,8 +224,12 @@ def _recipe_table(numbers: dict, base_min: float) -> tuple[list[str], list[tuple
     """The recipe section's table rows and its winners (row, cost per model in minutes) from the grid's numbers."""
     lines = ["| model | start | LLM | overall (%) [95% CI] | vs baseline, paired [95% CI] | cost per model (min) |",
              "|---|---|---|---|---|---|"]  # fmt: skip
-    winners = []
+    winners, seen = [], set()
     for row in numbers["rows"]:
+        same = (row["model"], row["init"], row["frozen_llm"])
+        if same in seen:  # one training listed under both recipes (pi0.5 trains its LLM in each)
+            continue
+        seen.add(same)
         cost = row["train_min"] + row["eval_min"] + (base_min if row["init"] == "base" else 0.0)
         versus = row.get("vs_baseline")
         lines.append(f"| {row['model']} | {row['init']} | {'frozen' if row['frozen_llm'] else 'trained'} | "
