@@ -90,6 +90,12 @@ def test_resume_matches_an_uninterrupted_run(dataset, tmp_path):
     shutil.rmtree(tmp_path / "split/step_000020")
     train(config(dataset, tmp_path / "split", resume=True), progress=False)
     assert training_seconds(tmp_path / "split/step_000020") is None
+    # A record that is not seconds is named, for the reader and for a resume alike.
+    state_file.write_text(json.dumps(state | {"train_s": "soon"}))
+    with pytest.raises(CheckpointError, match=r"step_000010/train_state.json: train_s='soon' is not a number"):
+        training_seconds(tmp_path / "split/step_000010")
+    with pytest.raises(CheckpointError, match="train_s='soon'"):
+        ckpt_mod.load_training_state(tmp_path / "split/step_000010")
 
 
 def test_existing_run_is_not_overwritten(dataset, tmp_path):

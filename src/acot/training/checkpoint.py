@@ -138,10 +138,20 @@ def check_state_fits(own: dict[str, torch.Tensor], tensors: dict[str, torch.Tens
         )
 
 
+def _recorded_seconds(state: dict, path: Path) -> float | None:
+    """train_state.json's "train_s": None when absent (older checkpoints); anything but seconds is an error."""
+    value = state.get("train_s")
+    if value is None:
+        return None
+    if isinstance(value, bool) or not isinstance(value, int | float) or not value >= 0:
+        raise CheckpointError(f"{path / 'train_state.json'}: train_s={value!r} is not a number of seconds >= 0")
+    return float(value)
+
+
 def training_seconds(path: str | Path) -> float | None:
     """The training wall-clock a checkpoint records up to its step (None: older checkpoints did not record it)."""
-    value = json.loads((check_checkpoint(path) / "train_state.json").read_text()).get("train_s")
-    return None if value is None else float(value)
+    path = check_checkpoint(path)
+    return _recorded_seconds(json.loads((path / "train_state.json").read_text()), path)
 
 
 def resolve_policy_path(path: str | Path) -> Path:
@@ -191,5 +201,5 @@ def load_training_state(path: str | Path) -> dict:
         "ema": load_file(path / "ema.safetensors"),
         "optimizer": optimizer,
         "scheduler": state["scheduler"],
-        "train_s": state.get("train_s"),
+        "train_s": _recorded_seconds(state, path),
     }
