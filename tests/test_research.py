@@ -3,6 +3,7 @@ that initializes ACoT exactly as a real pi0.5 does) and the fine-tuning grid (ce
 
 import dataclasses
 import json
+import shutil
 from pathlib import Path
 
 import pytest
@@ -13,6 +14,7 @@ from acot.config import make_config
 from acot.experiments import Budget
 from acot.models import ACoTPolicy
 from acot.models.weights import load_pretrained
+from acot.records import RecordError
 from acot.research import (
     HELD_OUT,
     GridConfig,
@@ -104,13 +106,19 @@ def test_grid_cells_share_equal_trainings():
         GridConfig(recipes=("frozen",))
 
 
-def test_grid_trains_evaluates_pairs_and_resumes(base, tmp_path, monkeypatch):
+@pytest.fixture(scope="module")
+def finished_grid(base, tmp_path_factory):
     out, _ = base
-    cfg = GridConfig(out=str(tmp_path / "grid"), models=("pi05", "acot"), inits=("scratch", "base"),
+    root = tmp_path_factory.mktemp("grid")
+    cfg = GridConfig(out=str(root / "grid"), models=("pi05", "acot"), inits=("scratch", "base"),
                      recipes=("official",), seeds=(0,), base=str(out), tasks=("reach-v3",), demos=1, budget=TINY,
                      heldout_demos=1, heldout_frames=4, resamples=200)  # fmt: skip
-    result = grid(cfg, progress=False)
-    cells = tmp_path / "grid" / "cells"
+    return cfg, grid(cfg, progress=False)
+
+
+def test_grid_trains_evaluates_pairs_and_resumes(finished_grid, tmp_path, monkeypatch):
+    cfg, result = finished_grid
+    cells = Path(cfg.out) / "cells"
     assert sorted(p.name for p in cells.iterdir()) == [
         "acot-base-llm_frozen_seed0",
         "acot-scratch-llm_frozen_seed0",
@@ -131,25 +139,84 @@ def test_grid_trains_evaluates_pairs_and_resumes(base, tmp_path, monkeypatch):
     assert set(rows) == {("pi05", "scratch"), ("acot", "scratch"), ("pi05", "base"), ("acot", "base")}
     assert "vs_baseline" in rows[("acot", "base")] and "vs_baseline" not in rows[("pi05", "base")]
     assert "the base's effect" in table and "held-out action errors" in table
-    assert (tmp_path / "grid" / "finetune.md").read_text().endswith(table)
+    assert (Path(cfg.out) / "finetune.md").read_text().endswith(table)
     errors = json.loads((cells / "acot-base-llm_frozen_seed0" / "action_errors.json").read_text())["errors"]
     # The EAR's error per action dim (the noise scale of acot_ref_noise) averages back to its overall error.
     assert len(errors["reference_rms"]) == 4
     assert sum(x * x for x in errors["reference_rms"]) / 4 == pytest.approx(errors["reference"], rel=1e-6)
     # A rerun reads every cell back: nothing trains or evaluates again.
+    _no_work(monkeypatch)
+    assert grid(cfg, progress=False)["table"] == table
+    # Cells run before records existed are recorded from their folders, still without any work.
+    again = dataclasses.replace(cfg, records=str(tmp_path / "again"))
+    assert grid(again, progress=False)["table"] == table
+    assert sorted(p.name for p in (tmp_path / "again").iterdir()) == sorted(f"{p.name}.json" for p in cells.iterdir())
+    # Results of other episode configurations are never compared.
+    with pytest.raises(RecordError, match=r"made under other settings \(episodes: recorded .*'episodes': 2"):
+        grid(dataclasses.replace(cfg, budget=dataclasses.replace(TINY, eval_episodes=3)), progress=False)
+    assert grid(dataclasses.replace(cfg, plan=True), progress=False)["cells"]
+
+
+def _no_work(monkeypatch):
     import acot.eval.rollout
-    import acot.research as research
     import acot.sim.collect
     import acot.training.train
 
-    monkeypatch.setattr(acot.training.train, "train", lambda *a, **k: pytest.fail("trained a finished cell"))
-    monkeypatch.setattr(acot.eval.rollout, "evaluate", lambda *a, **k: pytest.fail("evaluated a finished cell"))
-    monkeypatch.setattr(acot.sim.collect, "collect", lambda *a, **k: pytest.fail("collected again"))
-    assert grid(cfg, progress=False)["table"] == table
-    # Results of other episode configurations are never compared.
-    with pytest.raises(ValueError, match=r"evaluated with other \['episodes'\]"):
-        grid(dataclasses.replace(cfg, budget=dataclasses.replace(TINY, eval_episodes=3)), progress=False)
-    assert research.grid(dataclasses.replace(cfg, plan=True), progress=False)["cells"]
+    monkeypatch.setattr(acot.training.train, "train", lambda *a, **k: pytest.fail("trained a recorded cell"))
+    monkeypatch.setattr(acot.eval.rollout, "evaluate", lambda *a, **k: pytest.fail("evaluated a recorded cell"))
+    monkeypatch.setattr(acot.sim.collect, "collect", lambda *a, **k: pytest.fail("collected for a recorded cell"))
+
+
+def test_a_report_rebuilds_from_committed_records_alone(finished_grid, tmp_path, monkeypatch):
+    """The runs are lost with the machine; the records (small JSON, committed) rebuild the same report on a fresh
+    clone, and a record made under other settings, or from other data or another base, is refused by name."""
+    cfg, result = finished_grid
+    robust = dataclasses.replace(cfg, robustness_level=1, robustness_episodes=1)
+    robust_table = grid(robust, progress=False)["table"]
+    assert robust_table.startswith(result["table"]) and "### robustness (level 1, 1 episodes" in robust_table
+    records = tmp_path / "records"
+    shutil.copytree(Path(cfg.out) / "records", records)
+    saved = {p.name: p.read_text() for p in records.iterdir()}
+    assert sorted(saved) == [f"{c}.json" for c in sorted(p.name for p in (Path(cfg.out) / "cells").iterdir())]
+    record = json.loads(saved["acot-base-llm_frozen_seed0.json"])
+    assert record["key"]["init"] == "base" and len(record["key"]["base"]) == 16 and record["key"]["data"]
+    assert [o[:2] for o in record["outcomes"]] == [["reach-v3", 0], ["reach-v3", 1]]
+    assert record["timing"]["train_s"] > 0 and set(record["action_errors"]) == {"heldout", "frames", "errors"}
+    fresh = dataclasses.replace(cfg, out=str(tmp_path / "fresh"), base=str(tmp_path / "no-base"), records=str(records))
+    _no_work(monkeypatch)
+    assert grid(fresh, progress=False)["table"] == result["table"]
+    assert grid(dataclasses.replace(fresh, robustness_level=1, robustness_episodes=1), progress=False)["table"] == (
+        robust_table
+    )
+    assert {p.name: p.read_text() for p in records.iterdir()} == saved  # read, never rewritten
+    with pytest.raises(RecordError, match=r"lacks its robustness rates \(level2_episodes1\), and the cell's"):
+        grid(dataclasses.replace(fresh, robustness_level=2, robustness_episodes=1), progress=False)
+    # Another training budget: the record names what differs.
+    with pytest.raises(RecordError, match=r"pi05-scratch-llm_trained_seed0.json was made under other settings "
+                                          r"\(budget: recorded .*'steps': 2"):  # fmt: skip
+        grid(dataclasses.replace(fresh, budget=dataclasses.replace(TINY, steps=3)), progress=False)
+    # Records of two datasets in one report.
+    other = json.loads(saved["acot-scratch-llm_frozen_seed0.json"])
+    other["key"]["data"] = "0" * 16
+    (records / "acot-scratch-llm_frozen_seed0.json").write_text(json.dumps(other))
+    with pytest.raises(RecordError, match="records come from different data"):
+        grid(fresh, progress=False)
+    # Data on this machine that is not the records' data (here: the original data with one parquet changed).
+    (records / "acot-scratch-llm_frozen_seed0.json").write_text(saved["acot-scratch-llm_frozen_seed0.json"])
+    data = tmp_path / "fresh" / "data"
+    shutil.copytree(Path(cfg.out) / "data", data)
+    next((data / "data").rglob("*.parquet")).write_bytes(b"other")
+    with pytest.raises(RecordError, match=r"made under other settings \(data: recorded"):
+        grid(fresh, progress=False)
+    shutil.rmtree(data)
+    # A record without the held-out measurement, whose checkpoint is gone, is not trained again silently.
+    bare = {k: v for k, v in json.loads(saved["pi05-base-llm_trained_seed0.json"]).items() if k != "action_errors"}
+    (records / "pi05-base-llm_trained_seed0.json").write_text(json.dumps(bare))
+    with pytest.raises(RecordError, match="pi05-base-llm_trained_seed0.json lacks action errors"):
+        grid(fresh, progress=False)
+    (records / "pi05-base-llm_trained_seed0.json").write_text("{not json")
+    with pytest.raises(RecordError, match="pi05-base-llm_trained_seed0.json: not valid JSON"):
+        grid(fresh, progress=False)
 
 
 def test_grid_command_line(tmp_path, capsys):
@@ -157,7 +224,7 @@ def test_grid_command_line(tmp_path, capsys):
 
     main(["grid", "reference", "--out", str(tmp_path), "--inits", "scratch", "--seeds", "0", "--plan"])
     printed = capsys.readouterr().out
-    assert "acot_ref_sample-scratch-llm_frozen_seed0" in printed and "4 cells; to train 4, to evaluate 4" in printed
+    assert "acot_ref_sample-scratch-llm_frozen_seed0" in printed and "4 cells; to run 4" in printed
     assert not Path(tmp_path, "cells").exists()
 
 

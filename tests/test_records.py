@@ -1,0 +1,83 @@
+"""Cell records: content fingerprints, the settings check and the one-dataset-one-base rule (the grid's use of them
+is in test_research.py)."""
+
+import json
+
+import pytest
+
+from acot.records import (
+    RecordError,
+    agreed_fingerprints,
+    base_fingerprint,
+    check_key,
+    data_fingerprint,
+    read_record,
+    record_result,
+    write_record,
+)
+
+
+def _dataset(root, actions=b"a"):
+    (root / "meta").mkdir(parents=True)
+    (root / "meta" / "info.json").write_text('{"fps": 10}')
+    (root / "data" / "chunk-000").mkdir(parents=True)
+    (root / "data" / "chunk-000" / "file-000.parquet").write_bytes(actions)
+    (root / "videos").mkdir()
+    return root
+
+
+def test_fingerprints_follow_the_demonstrations_not_the_videos_or_the_path(tmp_path):
+    a = _dataset(tmp_path / "a")
+    fp = data_fingerprint(a)
+    assert len(fp) == 16 and data_fingerprint(_dataset(tmp_path / "b")) == fp
+    (a / "videos" / "x.mp4").write_bytes(b"re-encoded")
+    assert data_fingerprint(a) == fp
+    assert data_fingerprint(_dataset(tmp_path / "c", b"other actions")) != fp
+    (a / "meta" / "info.json").write_text('{"fps": 20}')
+    assert data_fingerprint(a) != fp
+    with pytest.raises(RecordError, match="not a collected dataset"):
+        data_fingerprint(tmp_path / "missing")
+    (tmp_path / "ckpt").mkdir()
+    with pytest.raises(RecordError, match="no model.safetensors"):
+        base_fingerprint(tmp_path / "ckpt")
+    (tmp_path / "ckpt" / "model.safetensors").write_bytes(b"w")
+    first = base_fingerprint(tmp_path / "ckpt")
+    (tmp_path / "ckpt" / "model.safetensors").write_bytes(b"w2")
+    assert base_fingerprint(tmp_path / "ckpt") != first
+
+
+KEY = {"model": "acot", "seed": 1, "budget": {"steps": 2000}, "data": "d" * 16, "base": "b" * 16}
+
+
+def test_a_record_round_trips_and_refuses_other_settings(tmp_path):
+    path = tmp_path / "acot-base-llm_frozen_seed1.json"
+    result = {"timing": {"train_s": 3.0}, "outcomes": {("reach-v3", 1): True, ("reach-v3", 0): False},
+              "action_errors": {"heldout": "h", "frames": 4, "errors": {"head": 0.5}}}  # fmt: skip
+    written = write_record(path, KEY, result)
+    record = read_record(path)
+    assert record == written and record["cell"] == path.stem and record["outcomes"][0] == ["reach-v3", 0, False]
+    back = record_result(record)
+    assert back["outcomes"] == result["outcomes"] and back["action_errors"] == result["action_errors"]
+    check_key(path, record, dict(KEY))
+    check_key(path, record, KEY | {"data": None, "base": None})  # not on this machine: not compared here
+    with pytest.raises(RecordError, match=r"other settings \(budget: recorded \{'steps': 2000\}, now \{'steps': 10"):
+        check_key(path, record, KEY | {"budget": {"steps": 10}})
+    with pytest.raises(RecordError, match=r"other settings \(base: recorded 'bbbb"):
+        check_key(path, record, KEY | {"base": "c" * 16})
+    with pytest.raises(RecordError, match=r"ref_shift: recorded None, now 2"):
+        check_key(path, record, KEY | {"ref_shift": 2})
+    assert read_record(tmp_path / "none.json") is None
+    path.write_text(json.dumps({"version": 0, "key": {}}))
+    with pytest.raises(RecordError, match="not an acot cell record of version 1"):
+        read_record(path)
+    path.write_text(json.dumps({"version": 1, "key": {}, "outcomes": [["reach-v3", 0]]}))
+    with pytest.raises(RecordError, match=r"'outcomes' must be a list of \[task, episode, success\]"):
+        read_record(path)
+
+
+def test_one_report_holds_one_dataset_and_one_base():
+    records = {"a": {"key": KEY}, "b": {"key": KEY | {"base": None}}, "c": {"key": KEY}}
+    assert agreed_fingerprints(records) == {"data": KEY["data"], "base": KEY["base"]}
+    assert agreed_fingerprints({}) == {"data": None, "base": None}
+    with pytest.raises(RecordError, match=r"different base .*'cccccccccccccccc': \['c'\]"):
+        agreed_fingerprints(records | {"c": {"key": KEY | {"base": "c" * 16}}})
