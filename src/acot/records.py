@@ -1,9 +1,9 @@
 """Result records of the research grids: one small JSON file per trained cell, meant to be committed.
 
 A cell's checkpoints and rollouts live under `runs/` and are lost with the machine; its record keeps what a report
-is built from (each episode's outcome, the wall-clock, the held-out action errors, the robustness rates) and what
-the numbers depend on (the preset, seed and recipe, the training budget, the episode configurations, and content
-fingerprints of the fine-tuning data and of the base). `acot grid` reads a matching record instead of training the
+is built from (each episode's outcome, the wall-clock, the held-out action errors, the robustness rates, and the
+commit of the code that wrote the record) and what the numbers depend on (the preset, seed and recipe, the
+training budget, the episode configurations, and content fingerprints of the fine-tuning data and of the base). `acot grid` reads a matching record instead of training the
 cell again, so a report rebuilds from committed records on a fresh clone and later seeds add to earlier ones.
 
 A record made under other settings is an error, never silently replaced or reused. A fingerprint is checked
@@ -118,7 +118,7 @@ def agreed_fingerprints(records: dict[str, dict]) -> dict[str, str | None]:
 def write_record(path: Path, key: dict, result: dict, extra: dict | None = None) -> dict:
     """Write the record of a cell: KEY, the grid's RESULT ({"timing", "outcomes": {(task, episode): success},
     optional "action_errors"}) and EXTRA (e.g. robustness rates) -> the record."""
-    record = {"version": VERSION, "cell": path.stem, "code": code_version(), "key": key,
+    record = {"version": VERSION, "cell": path.stem, "recorded_by": code_version(), "key": key,
               "timing": result.get("timing", {}),
               "outcomes": [[t, int(e), bool(s)] for (t, e), s in sorted(result["outcomes"].items())]}  # fmt: skip
     for name in ("action_errors", "robustness"):
