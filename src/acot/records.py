@@ -3,8 +3,9 @@
 A cell's checkpoints and rollouts live under `runs/` and are lost with the machine; its record keeps what a report
 is built from (each episode's outcome, the wall-clock, the held-out action errors, the robustness rates, and the
 commit of the code that wrote the record) and what the numbers depend on (the preset, seed and recipe, the
-training budget, the episode configurations, and content fingerprints of the fine-tuning data and of the base). `acot grid` reads a matching record instead of training the
-cell again, so a report rebuilds from committed records on a fresh clone and later seeds add to earlier ones.
+training budget, the episode configurations, and content fingerprints of the fine-tuning data and of the base).
+`acot grid` reads a matching record instead of training the cell again, so a report rebuilds from committed
+records on a fresh clone and later seeds add to earlier ones.
 
 A record made under other settings is an error, never silently replaced or reused. A fingerprint is checked
 against the data or base on this machine when they are here; when they are not, every record of one report must
