@@ -214,6 +214,8 @@ def test_a_report_rebuilds_from_committed_records_alone(finished_grid, tmp_path,
     (records / "pi05-base-llm_trained_seed0.json").write_text(json.dumps(bare))
     with pytest.raises(RecordError, match="pi05-base-llm_trained_seed0.json lacks action errors"):
         grid(fresh, progress=False)
+    with pytest.raises(RecordError, match=r"--records .*seed0.json is a file, not a folder"):
+        grid(dataclasses.replace(fresh, records=str(records / "pi05-base-llm_trained_seed0.json")), progress=False)
     (records / "pi05-base-llm_trained_seed0.json").write_text("{not json")
     with pytest.raises(RecordError, match="pi05-base-llm_trained_seed0.json: not valid JSON"):
         grid(fresh, progress=False)

@@ -44,8 +44,7 @@ def data_fingerprint(root: Path) -> str:
     indices). Videos are left out: their encoder may write different bytes for the same rendered frames."""
     root = Path(root)
     files = [root / "meta" / "info.json", *(root / "data").rglob("*.parquet")]
-    missing = [str(f) for f in files[:1] if not f.is_file()]
-    if missing or len(files) == 1:
+    if not files[0].is_file() or len(files) == 1:
         raise RecordError(f"{root}: not a collected dataset (no meta/info.json or no data/**/*.parquet)")
     return digest(files, root)
 
@@ -116,16 +115,15 @@ def agreed_fingerprints(records: dict[str, dict]) -> dict[str, str | None]:
     return agreed
 
 
-def write_record(path: Path, key: dict, result: dict, extra: dict | None = None) -> dict:
-    """Write the record of a cell: KEY, the grid's RESULT ({"timing", "outcomes": {(task, episode): success},
-    optional "action_errors"}) and EXTRA (e.g. robustness rates) -> the record."""
+def write_record(path: Path, key: dict, result: dict) -> dict:
+    """Write the record of a cell: KEY and the grid's RESULT ({"timing", "outcomes": {(task, episode): success},
+    optional "action_errors" and "robustness"}) -> the record."""
     record = {"version": VERSION, "cell": path.stem, "recorded_by": code_version(), "key": key,
               "timing": result.get("timing", {}),
               "outcomes": [[t, int(e), bool(s)] for (t, e), s in sorted(result["outcomes"].items())]}  # fmt: skip
     for name in ("action_errors", "robustness"):
         if name in result:
             record[name] = result[name]
-    record.update(extra or {})
     path.parent.mkdir(parents=True, exist_ok=True)
     write_json(path, json.loads(json.dumps(record, default=float)))
     return record

@@ -375,23 +375,31 @@ class _Cells:
         self.data_dir = Path(cfg.data) if cfg.data else self.root / "data"
         self.heldout_dir = Path(cfg.heldout) if cfg.heldout else self.root / "heldout"
         self.wants_heldout = bool(cfg.heldout) or cfg.heldout_demos > 0
+        if self.records_dir.exists() and not self.records_dir.is_dir():
+            raise RecordError(f"--records {self.records_dir} is a file, not a folder of cell records")
         self.records: dict[str, dict] = {}
         self._data: Path | None = None
         self._base: Path | None = None
+        self._digests: dict[Path, str] = {}  # each dataset or base is hashed once per run
+
+    def fingerprint(self, path: Path, base: bool = False) -> str:
+        if path not in self._digests:
+            self._digests[path] = base_fingerprint(path) if base else data_fingerprint(path)
+        return self._digests[path]
 
     def fingerprints(self) -> tuple[str | None, str | None]:
         """(data, base) fingerprints of what is on this machine; None for what is not."""
-        data = data_fingerprint(self.data_dir) if (self.data_dir / "meta" / "info.json").is_file() else None
+        data = self.fingerprint(self.data_dir) if (self.data_dir / "meta" / "info.json").is_file() else None
         base = None
         if "base" in self.cfg.inits:
             try:
-                base = base_fingerprint(resolve_base(self.cfg.base))
+                base = self.fingerprint(resolve_base(self.cfg.base), base=True)
             except FileNotFoundError:
                 pass
         return data, base
 
     def heldout_fingerprint(self) -> str | None:
-        return data_fingerprint(self.heldout_dir) if (self.heldout_dir / "meta" / "info.json").is_file() else None
+        return self.fingerprint(self.heldout_dir) if (self.heldout_dir / "meta" / "info.json").is_file() else None
 
     def data(self) -> Path:
         if self._data is None:
@@ -413,7 +421,7 @@ class _Cells:
         if not self.cfg.heldout and not (self.heldout_dir / "meta" / "info.json").is_file():
             collect(CollectConfig(out=str(self.heldout_dir), tasks=self.cfg.tasks, episodes=self.cfg.heldout_demos,
                                   workers=self.cfg.budget.workers, split="eval"), progress=self.progress)  # fmt: skip
-        return self.heldout_dir, data_fingerprint(self.heldout_dir)
+        return self.heldout_dir, self.fingerprint(self.heldout_dir)
 
     def cell(self, row: tuple[str, str, str], seed: int) -> Cell:
         return grid_cell(self.cfg, *row, seed, self.base() if row[1] == "base" else "")
@@ -458,8 +466,8 @@ class _Cells:
             row, seed = keys[folder]
             cell = self.cell(row, seed)
             data = self.data()
-            key = cell_key(self.cfg, cell, row[1], data_fingerprint(data),
-                           base_fingerprint(Path(cell.init_from)) if cell.init_from else None)  # fmt: skip
+            key = cell_key(self.cfg, cell, row[1], self.fingerprint(data),
+                           self.fingerprint(Path(cell.init_from), base=True) if cell.init_from else None)  # fmt: skip
             for name in ("data", "base"):
                 if agreed[name] is not None and key[name] is not None and key[name] != agreed[name]:
                     raise RecordError(f"the {name} here ({key[name]}) is not the {name} of the records in "
