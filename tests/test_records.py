@@ -4,6 +4,8 @@ is in test_research.py)."""
 import json
 
 import pytest
+import torch
+from safetensors.torch import save_file
 
 from acot.records import (
     RecordError,
@@ -37,13 +39,39 @@ def test_fingerprints_follow_the_demonstrations_not_the_videos_or_the_path(tmp_p
     assert data_fingerprint(a) != fp
     with pytest.raises(RecordError, match="not a collected dataset"):
         data_fingerprint(tmp_path / "missing")
-    (tmp_path / "ckpt").mkdir()
-    with pytest.raises(RecordError, match="no model.safetensors"):
-        base_fingerprint(tmp_path / "ckpt")
-    (tmp_path / "ckpt" / "model.safetensors").write_bytes(b"w")
-    first = base_fingerprint(tmp_path / "ckpt")
-    (tmp_path / "ckpt" / "model.safetensors").write_bytes(b"w2")
-    assert base_fingerprint(tmp_path / "ckpt") != first
+
+
+def _weights(folder, name, tensors, **metadata):
+    folder.mkdir(exist_ok=True)
+    save_file(tensors, str(folder / name), metadata=metadata or None)
+    return folder
+
+
+def test_the_base_fingerprint_follows_the_weights_init_from_loads(tmp_path):
+    """A step folder's EMA weights (not its raw weights) and an exported policy holding them agree; file metadata
+    and the raw weights do not count, any value does."""
+    ema = {"head.w": torch.arange(6.0).reshape(2, 3), "head.b": torch.zeros(2, dtype=torch.bfloat16)}
+    step = _weights(tmp_path / "step", "ema.safetensors", ema)
+    _weights(step, "model.safetensors", {"head.w": torch.ones(2, 3), "head.b": torch.ones(2, dtype=torch.bfloat16)})
+    for f in ("optimizer.safetensors", "train_state.json", "config.json", "norm_stats.json"):
+        (step / f).write_text("{}")
+    export = _weights(tmp_path / "export", "model.safetensors", ema, source=str(step))
+    for f in ("config.json", "norm_stats.json"):
+        (export / f).write_text("{}")
+    fp = base_fingerprint(step)
+    assert len(fp) == 16 and base_fingerprint(export) == fp
+    _weights(step, "model.safetensors", {"head.w": torch.full((2, 3), 7.0)})  # the raw weights are not loaded
+    assert base_fingerprint(step) == fp
+    changed = {**ema, "head.w": ema["head.w"] + 1e-3}
+    assert base_fingerprint(_weights(export, "model.safetensors", changed)) != fp
+    renamed = {"head.v" if k == "head.w" else k: v for k, v in ema.items()}
+    assert base_fingerprint(_weights(export, "model.safetensors", renamed)) != fp
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(RecordError, match="empty: no base weights to fingerprint"):
+        base_fingerprint(tmp_path / "empty")
+    (export / "model.safetensors").write_bytes(b"not safetensors")
+    with pytest.raises(RecordError, match="export: no base weights to fingerprint"):
+        base_fingerprint(export)
 
 
 KEY = {"model": "acot", "seed": 1, "budget": {"steps": 2000}, "data": "d" * 16, "base": "b" * 16}

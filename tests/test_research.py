@@ -14,11 +14,12 @@ from acot.config import make_config
 from acot.experiments import Budget
 from acot.models import ACoTPolicy
 from acot.models.weights import load_pretrained
-from acot.records import RecordError
+from acot.records import RecordError, base_fingerprint
 from acot.research import (
     HELD_OUT,
     GridConfig,
     PretrainConfig,
+    export_base,
     grid,
     grid_cell,
     pretrain,
@@ -86,6 +87,45 @@ def test_acot_from_the_base_starts_both_experts_from_its_action_expert(base):
     assert report.initialized and all(k.startswith(("iar.", "agp.")) for k in report.initialized)
     assert not report.missing and not report.mismatched and not report.unexpected
     assert "copied into the EAR" in (out / "acot_init_report.txt").read_text()
+
+
+def test_the_exported_base_stands_in_for_its_checkpoint(base):
+    """`acot pretrain` also exports the base (EMA weights, config, statistics: what a later machine keeps); --base
+    takes the export, with the checkpoint's fingerprint, and an ACoT model starts from it exactly as from the
+    checkpoint."""
+    out, _ = base
+    ckpt, export = resolve_base(out), out / "export"
+    assert resolve_base(export) == export and not (export / "train_state.json").exists()
+    assert base_fingerprint(export) == base_fingerprint(ckpt)
+    policies = [ACoTPolicy(make_config("acot", "tiny")) for _ in range(2)]
+    for policy, source in zip(policies, (ckpt, export), strict=True):
+        torch.manual_seed(0)  # IAR and AGP start fresh: the same draws for both
+        policy.load_state_dict({k: torch.randn_like(v) for k, v in policy.state_dict().items()})
+        load_pretrained(policy, source)
+    theirs = policies[1].state_dict()
+    for name, tensor in policies[0].state_dict().items():
+        torch.testing.assert_close(theirs[name], tensor, rtol=0, atol=0, msg=name)
+
+
+def test_the_export_follows_the_base_it_was_made_from(base, tmp_path):
+    """A base trained on (more steps) gets a new export; the same step keeps its own; anything else there stays."""
+    out, _ = base
+    ckpt = resolve_base(out)
+    later = tmp_path / "train" / "step_000004"
+    shutil.copytree(ckpt, later)
+    export = export_base(later, tmp_path / "export")
+    assert json.loads((export / "config.json").read_text())["exported_from"]["checkpoint"] == str(later)
+    assert export_base(ckpt, export) == export
+    assert json.loads((export / "config.json").read_text())["exported_from"]["checkpoint"] == str(ckpt)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["export", "train"]
+    when = (export / "model.safetensors").stat().st_mtime_ns
+    export_base(ckpt, export)
+    assert (export / "model.safetensors").stat().st_mtime_ns == when  # already this step's export: not rewritten
+    (tmp_path / "mine").mkdir()
+    (tmp_path / "mine" / "notes.txt").write_text("keep")
+    with pytest.raises(FileExistsError, match="mine exists and is not an export"):
+        export_base(ckpt, tmp_path / "mine")
+    assert (tmp_path / "mine" / "notes.txt").read_text() == "keep"
 
 
 def test_grid_cells_share_equal_trainings():

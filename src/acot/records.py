@@ -50,11 +50,26 @@ def data_fingerprint(root: Path) -> str:
 
 
 def base_fingerprint(checkpoint: Path) -> str:
-    """The base checkpoint's weights (model.safetensors, the weights --init-from loads)."""
-    weights = Path(checkpoint) / "model.safetensors"
-    if not weights.is_file():
-        raise RecordError(f"{checkpoint}: no model.safetensors to fingerprint")
-    return digest([weights], weights.parent)
+    """The weights --init-from takes from the base: a step folder's EMA weights, or an exported policy's
+    model.safetensors (`acot export`, which holds those EMA weights). Hashed as tensors (sorted names, dtypes, shapes
+    and values), not file bytes, so a base and its export share one fingerprint."""
+    import torch
+    from safetensors import SafetensorError
+    from safetensors.torch import load_file
+
+    from acot.training.checkpoint import CheckpointError, weights_file
+
+    try:
+        weights = weights_file(checkpoint, "ema")
+        tensors = load_file(weights)
+    except (CheckpointError, SafetensorError, OSError) as exc:
+        raise RecordError(f"{checkpoint}: no base weights to fingerprint ({exc})") from None
+    h = hashlib.sha256()
+    for name in sorted(tensors):
+        t = tensors[name].contiguous()
+        h.update(f"{name}\0{t.dtype}\0{tuple(t.shape)}\0".encode())
+        h.update(t.view(-1).view(torch.uint8).numpy().tobytes() if t.numel() else b"")
+    return h.hexdigest()[:16]
 
 
 def code_version() -> str:

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import shutil
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
@@ -38,7 +39,7 @@ from acot.experiments import (
     timed_dataset,
     timed_train,
 )
-from acot.files import write_json
+from acot.files import read_json, write_json
 from acot.records import (
     RecordError,
     agreed_fingerprints,
@@ -127,17 +128,46 @@ def pretrain(cfg: PretrainConfig, progress: bool = True) -> dict:
     # What --init-from does with it for ACoT: the EAR and the head from its action expert, IAR and AGP fresh.
     report = load_pretrained(ACoTPolicy(make_config("acot", "tiny")), ckpt)
     (root / "acot_init_report.txt").write_text(report.summary() + "\n")
+    # The base without its training state (EMA weights, config, statistics; 14 MB at the tiny size): what to keep
+    # past this machine. --base and --init-from take it as they take the checkpoint, with the same fingerprint.
+    export_base(ckpt, root / "export")
     print(f"base checkpoint: {ckpt} ({frames} frames of {len(tasks)} tasks); fine-tune with --init-from {ckpt}")
+    print(f"to keep it: {root / 'export'} (its EMA weights; --base and --init-from take it like the checkpoint)")
     print(report.summary().splitlines()[0])
     return timing
 
 
+def export_base(ckpt: Path, out: Path) -> Path:
+    """OUT: CKPT exported, unless it already is; an export of another step (a base trained on with more steps) is
+    replaced, the new one written beside it first."""
+    from acot.training.export import export_policy
+
+    if out.exists():
+        source = read_json(out / "config.json").get("exported_from", {}) if (out / "config.json").is_file() else {}
+        if source.get("checkpoint") == str(ckpt):
+            return out
+        if not source:
+            raise FileExistsError(f"{out} exists and is not an export of a base checkpoint; move it away")
+    fresh = out.with_name(out.name + ".new")
+    if fresh.exists():  # left by a run stopped between the export and the swap: a complete export, of some step
+        shutil.rmtree(fresh)
+    export_policy(ckpt, fresh)
+    if out.exists():
+        shutil.rmtree(out)
+    fresh.rename(out)
+    return out
+
+
+EXPORTED = ("config.json", "model.safetensors", "norm_stats.json")  # what `acot export` writes
+
+
 def resolve_base(path: str | Path) -> Path:
-    """A step folder, a run folder (its latest step) or `acot pretrain`'s OUT (OUT/train's latest step)."""
+    """A step folder, an exported policy (`acot export`: the base's EMA weights, the form to keep or commit), a run
+    folder (its latest step) or `acot pretrain`'s OUT (OUT/train's latest step)."""
     from acot.training.checkpoint import latest_checkpoint
 
     path = Path(path)
-    if (path / "train_state.json").is_file():
+    if (path / "train_state.json").is_file() or all((path / f).is_file() for f in EXPORTED):
         return path
     for run in (path, path / "train"):
         last = latest_checkpoint(run) if run.is_dir() else None
