@@ -68,7 +68,7 @@ def base_fingerprint(checkpoint: Path) -> str:
     for name in sorted(tensors):
         t = tensors[name].contiguous()
         h.update(f"{name}\0{t.dtype}\0{tuple(t.shape)}\0".encode())
-        h.update(t.view(-1).view(torch.uint8).numpy().tobytes() if t.numel() else b"")
+        h.update(t.view(-1).view(torch.uint8).numpy().tobytes())
     return h.hexdigest()[:16]
 
 

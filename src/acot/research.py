@@ -158,13 +158,10 @@ def export_base(ckpt: Path, out: Path) -> Path:
     return out
 
 
-EXPORTED = ("config.json", "model.safetensors", "norm_stats.json")  # what `acot export` writes
-
-
 def resolve_base(path: str | Path) -> Path:
     """A step folder, an exported policy (`acot export`: the base's EMA weights, the form to keep or commit), a run
     folder (its latest step) or `acot pretrain`'s OUT (OUT/train's latest step)."""
-    from acot.training.checkpoint import latest_checkpoint
+    from acot.training.checkpoint import EXPORTED, latest_checkpoint
 
     path = Path(path)
     if (path / "train_state.json").is_file() or all((path / f).is_file() for f in EXPORTED):

@@ -23,6 +23,7 @@ from safetensors.torch import load_file, save_file
 
 STEP_DIR = re.compile(r"^step_(\d{6,})$")
 REQUIRED = ("model.safetensors", "ema.safetensors", "train_state.json", "config.json", "norm_stats.json")
+EXPORTED = ("model.safetensors", "config.json", "norm_stats.json")  # an exported policy (`acot export`)
 
 
 class CheckpointError(ValueError):
@@ -169,7 +170,7 @@ def weights_file(path: str | Path, which: str = "ema") -> Path:
         return check_checkpoint(path) / f"{which}.safetensors"
     if not path.is_dir():
         raise CheckpointError(f"{path}: checkpoint folder not found")
-    missing = [f for f in ("model.safetensors", "config.json", "norm_stats.json") if not (path / f).is_file()]
+    missing = [f for f in EXPORTED if not (path / f).is_file()]
     if missing:
         raise CheckpointError(f"{path}: neither a training checkpoint nor an exported policy (missing {missing})")
     return path / "model.safetensors"
