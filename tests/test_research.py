@@ -126,6 +126,10 @@ def test_the_export_follows_the_base_it_was_made_from(base, tmp_path):
     with pytest.raises(FileExistsError, match="mine exists and is not an export"):
         export_base(ckpt, tmp_path / "mine")
     assert (tmp_path / "mine" / "notes.txt").read_text() == "keep"
+    (tmp_path / "mine" / "config.json").write_text(json.dumps({"exported_from": "by hand"}))
+    with pytest.raises(FileExistsError, match="mine exists and is not an export"):
+        export_base(ckpt, tmp_path / "mine")
+    assert (tmp_path / "mine" / "notes.txt").read_text() == "keep"
 
 
 def test_grid_cells_share_equal_trainings():

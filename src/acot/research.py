@@ -143,11 +143,11 @@ def export_base(ckpt: Path, out: Path) -> Path:
     from acot.training.export import export_policy
 
     if out.exists():
-        source = read_json(out / "config.json").get("exported_from", {}) if (out / "config.json").is_file() else {}
-        if source.get("checkpoint") == str(ckpt):
-            return out
-        if not source:
+        source = read_json(out / "config.json").get("exported_from") if (out / "config.json").is_file() else None
+        if not isinstance(source, dict) or not source.get("checkpoint"):
             raise FileExistsError(f"{out} exists and is not an export of a base checkpoint; move it away")
+        if source["checkpoint"] == str(ckpt):
+            return out
     fresh = out.with_name(out.name + ".new")
     if fresh.exists():  # left by a run stopped between the export and the swap: a complete export, of some step
         shutil.rmtree(fresh)
