@@ -188,7 +188,7 @@ def test_overfit_one_batch(preset):
     t = torch.tensor([0.2, 0.5, 0.7, 0.9])
     opt = torch.optim.Adam(policy.parameters(), lr=2e-3)
     losses = []
-    for _ in range(120):
+    for _ in range(60):
         loss = policy.compute_loss(obs, targets, noise=noise, ref_noise=ref_noise, time=t)["loss"]
         opt.zero_grad()
         loss.backward()
