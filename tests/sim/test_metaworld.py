@@ -11,6 +11,9 @@ from acot.sim.perturb import DIMENSIONS, Perturbation
 from tests.sim.frames import changed_keys
 
 SIZE = 64
+# The subprocess tests' deadline: a fresh MuJoCo process finishes in seconds alone, so it catches a hang, and
+# a suite run beside a training (4.6x slower) still passes it.
+DEADLINE_S = 300
 
 
 @pytest.fixture(scope="module")
@@ -135,7 +138,7 @@ def test_renders_headless_without_mujoco_gl_set():
             "env = make_env(EvalConfig(tasks=('reach-v3',), image_size=32), 'reach-v3')\n"
             "print(env.reset(0)['observation.images.corner2'].std() > 5)")  # fmt: skip
     env = {k: v for k, v in os.environ.items() if k != "MUJOCO_GL"}
-    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300)
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=DEADLINE_S)
     assert out.stdout.strip().splitlines()[-1:] == ["True"], out.stderr[-2000:]
 
 
@@ -155,5 +158,5 @@ def test_layout_shift_never_makes_metaworld_resets_hang():
             "for task in ('reach-v3', 'button-press-topdown-v3'):\n"
             "    env = MetaWorldEnv(task, 'eval', render=False, perturbation=Perturbation('layout', 2))\n"
             "    for e in range(10): env.reset(e)\nprint('done')")  # fmt: skip
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=DEADLINE_S)
     assert out.stdout.strip().endswith("done"), out.stderr[-2000:]
