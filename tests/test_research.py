@@ -184,6 +184,9 @@ def test_grid_trains_evaluates_pairs_and_resumes(finished_grid, tmp_path, monkey
     assert "vs_baseline" in rows[("acot", "base")] and "vs_baseline" not in rows[("pi05", "base")]
     assert "the base's effect" in table and "held-out action errors" in table
     assert (Path(cfg.out) / "finetune.md").read_text().endswith(table)
+    # A base row's cost counts the base's measured pretraining, read from its budget.json (the quickstart shows it).
+    spent = json.loads((Path(cfg.base) / "budget.json").read_text())
+    assert result["numbers"]["base_min"] == pytest.approx((spent["collect_s"] + spent["train_s"]) / 60)
     errors = json.loads((cells / "acot-base-llm_frozen_seed0" / "action_errors.json").read_text())["errors"]
     # The EAR's error per action dim (the noise scale of acot_ref_noise) averages back to its overall error.
     assert len(errors["reference_rms"]) == 4
@@ -233,6 +236,10 @@ def test_a_report_rebuilds_from_committed_records_alone(finished_grid, tmp_path,
         robust_table
     )
     assert {p.name: p.read_text() for p in records.iterdir()} == saved  # read, never rewritten
+    # The reports can go elsewhere (beside committed records); without the base here, its cost is unknown.
+    moved = grid(dataclasses.replace(fresh, reports=str(tmp_path / "reports")), progress=False)
+    assert json.loads((tmp_path / "reports" / "finetune.json").read_text())["base_min"] is None
+    assert (tmp_path / "reports" / "finetune.md").read_text().endswith(moved["table"])
     with pytest.raises(RecordError, match=r"lacks its robustness rates \(level2_episodes1\), and the cell's"):
         grid(dataclasses.replace(fresh, robustness_level=2, robustness_episodes=1), progress=False)
     # Another training budget: the record names what differs.

@@ -208,8 +208,11 @@ class QuickstartConfig:
     models: tuple[str, ...] = ("pi05", "acot")  # the baseline first
     budget: Budget = Budget()
     seed: int = 0
-    research: str = "runs/research/finetune.json"  # `acot grid finetune`'s numbers, for the report's recipe section
-    base_budget: str = "runs/base/budget.json"  # `acot pretrain`'s measured wall-clock (the base's cost)
+    # `acot grid finetune`'s reports (NAME.json), for the report's recipe section: a grid run here, and the reports
+    # committed with the project's records (rebuilt from them by README's commands); those not found are skipped.
+    research: tuple[str, ...] = ("runs/research/finetune.json", "results/research/reports/finetune_scratch.json",
+                                 "results/research/reports/finetune_base.json")  # fmt: skip
+    base_budget: str = "runs/base/budget.json"  # the base's cost, for a report that does not carry it (base_min)
     budget_min: float = 60.0  # the quickstart's wall-clock budget on 2 cores
 
 
@@ -218,6 +221,15 @@ def pct_interval(stat: dict, signed: bool = False) -> str:
     f = "+.1f" if signed else ".1f"
     lo, hi = stat["ci95"]
     return f"{100 * stat['mean']:{f}} [{100 * lo:{f}}, {100 * hi:{f}}]"
+
+
+def pretrain_minutes(budget_file: Path) -> float | None:
+    """The base's measured cost in minutes (collection + training) from `acot pretrain`'s budget.json; None
+    without the file."""
+    if not budget_file.is_file():
+        return None
+    b = read_json(budget_file)
+    return (float(b.get("collect_s", 0.0)) + float(b.get("train_s", 0.0))) / 60
 
 
 def _recipe_table(numbers: dict, base_min: float) -> tuple[list[str], list[tuple[dict, float]]]:
@@ -240,46 +252,51 @@ def _recipe_table(numbers: dict, base_min: float) -> tuple[list[str], list[tuple
     return lines, winners
 
 
-def recipe_section(research: Path, base_budget: Path, budget_min: float, run_min: float) -> list[str]:
-    """The report's answer to "which recipe wins, and at what cost": every row of `acot grid finetune`'s numbers
-    (RESEARCH) with its paired difference to the baseline and its wall-clock (a base row adds the base's
-    measured pretraining, BASE_BUDGET), and the verdict; without those numbers, where to get them."""
+def recipe_section(research: list[Path], base_budget: Path, budget_min: float, run_min: float) -> list[str]:
+    """The report's answer to "which recipe wins, and at what cost": every row of each of `acot grid finetune`'s
+    reports found in RESEARCH, with its paired difference to the baseline and its wall-clock (a base row adds the
+    base's measured pretraining: the report's base_min, else BASE_BUDGET's), and the verdict over all of them;
+    without any, where to get them. An unreadable report is named and left out; the files stay as they are."""
     head = ["## Which recipe wins", "",
             f"This run trains both models from scratch: that recipe fits the quickstart's {budget_min:.0f}-minute "
             f"budget on 2 cores (this run: {run_min:.0f} min)."]  # fmt: skip
-    if not research.is_file():
-        return [
-            *head[:-1],
-            head[-1] + f" The other recipes (the pretrained base of `acot pretrain`, the official "
-            f"frozen-LLM fine-tuning, everything trainable) are compared by `acot grid finetune`; its numbers "
-            f"({research}) were not found, so this report cannot say whether one of them wins.",
-            "",
-        ]
-    try:
-        numbers = read_json(research)
-        base_min = 0.0
-        if base_budget.is_file():
-            b = read_json(base_budget)
-            base_min = (b.get("collect_s", 0.0) + b.get("train_s", 0.0)) / 60
-        table, winners = _recipe_table(numbers, base_min)
-    except (ValueError, KeyError, TypeError, IndexError) as exc:  # the report still comes; the files stay as they are
-        reason = str(exc) if type(exc) is ValueError else f"a missing or malformed field ({type(exc).__name__}: {exc})"
-        warnings.warn(f"the report's recipe section is left out: {reason}", stacklevel=2)
-        return [*head[:-1], head[-1] + f" The numbers of `acot grid finetune` ({research}) or of the base "
-                f"({base_budget}) could not be read: {reason}. Rerun `acot grid finetune`: it reads its finished "
-                "cells back and writes them again.", ""]  # fmt: skip
-    seeds = numbers.get("seeds", [])
-    lines = [*head, f"`acot grid finetune` ({research}; seeds {seeds}, {numbers.get('configs')} paired episode "
-             "configurations) compares the recipes on the same data, steps and episodes:", "", *table]  # fmt: skip
+    found = [path for path in research if path.is_file()]
+    if not found:
+        names = ", ".join(str(path) for path in research) or "none given"
+        return [*head[:-1], head[-1] + f" The other recipes (the pretrained base of `acot pretrain`, the official "
+                f"frozen-LLM fine-tuning, everything trainable) are compared by `acot grid finetune`; its reports "
+                f"({names}) were not found, so this report cannot say whether one of them wins.", ""]  # fmt: skip
+    lines, winners = head, []
+    for path in found:
+        try:
+            numbers = read_json(path)
+            base_min = numbers.get("base_min")
+            if base_min is None:
+                base_min = pretrain_minutes(base_budget) or 0.0
+            table, won = _recipe_table(numbers, float(base_min))
+        except (ValueError, KeyError, TypeError, IndexError) as exc:  # the report still comes
+            reason = (
+                str(exc) if type(exc) is ValueError else f"a missing or malformed field ({type(exc).__name__}: {exc})"
+            )
+            warnings.warn(f"the report's recipe section leaves out {path}: {reason}", stacklevel=2)
+            lines += ["", f"The numbers of `acot grid finetune` ({path}) or of the base ({base_budget}) could not "
+                      f"be read: {reason}. Rerun the grid that wrote them: it reads its finished cells back and "
+                      "writes them again."]  # fmt: skip
+            continue
+        lines += ["", f"`acot grid finetune` ({path}; seeds {numbers.get('seeds', [])}, {numbers.get('configs')} "
+                  "paired episode configurations) compares the recipes on the same data, steps and episodes:", "",
+                  *table]  # fmt: skip
+        winners += [(path, row, cost) for row, cost in won]
     lines.append("")
     if not winners:
         lines.append("**No ACoT recipe beats the baseline** at the same start and recipe: every paired interval "
                      "includes zero or lies below it.")  # fmt: skip
-    for row, cost in winners:
+    for path, row, cost in winners:
         fits = "fits" if cost <= budget_min else "does not fit"
         diff = pct_interval(row["vs_baseline"], signed=True)
-        lines.append(f"**{row['model']} from {row['init']}** beats the baseline: paired difference {diff} points, "
-                     f"at {cost:.0f} min per model, which {fits} the {budget_min:.0f}-minute budget.")  # fmt: skip
+        lines.append(f"**{row['model']} from {row['init']}** ({path.name}) beats the baseline: paired difference "
+                     f"{diff} points, at {cost:.0f} min per model, which {fits} the {budget_min:.0f}-minute "
+                     "budget.")  # fmt: skip
     return [*lines, ""]
 
 
@@ -347,7 +364,7 @@ def quickstart(cfg: QuickstartConfig, progress: bool = True) -> dict:
           for m, r in results.items()),
         f"| total (the stages' sum) | {timing['total_s']:.0f} s |", "",
         *(f"- {m}: [evaluation report]({Cell(m, m, cfg.seed).folder}/eval/report.md)" for m in cfg.models), "",
-        *recipe_section(Path(cfg.research), Path(cfg.base_budget), cfg.budget_min, timing["total_s"] / 60),
+        *recipe_section([Path(p) for p in cfg.research], Path(cfg.base_budget), cfg.budget_min, timing["total_s"] / 60),
     ]  # fmt: skip
     (root / "report.md").write_text("\n".join(lines) + "\n")
     (root / "results.json").write_text(json.dumps({"results": results, "timing": timing}, indent=2))

@@ -35,6 +35,7 @@ from acot.experiments import (
     eval_config,
     finished,
     pct_interval,
+    pretrain_minutes,
     timed_cell,
     timed_dataset,
     timed_train,
@@ -158,6 +159,15 @@ def export_base(ckpt: Path, out: Path) -> Path:
     return out
 
 
+def base_minutes(base: Path) -> float | None:
+    """The base's measured pretraining in minutes, from the budget.json of `acot pretrain`'s OUT: BASE itself (OUT
+    or a committed copy of it), or above it (OUT/export, OUT/train/step_N); None where there is none."""
+    for folder in (base, base.parent, base.parent.parent):
+        if (folder / "budget.json").is_file():
+            return pretrain_minutes(folder / "budget.json")
+    return None
+
+
 def resolve_base(path: str | Path) -> Path:
     """A step folder, an exported policy (`acot export`: the base's EMA weights, the form to keep or commit), a run
     folder (its latest step) or `acot pretrain`'s OUT (OUT/train's latest step)."""
@@ -201,6 +211,7 @@ class GridConfig:
     robustness_episodes: int = 10  # per task and dimension
     resamples: int = 10_000  # bootstrap replicates
     plan: bool = False  # list the cells and what is finished; run nothing
+    reports: str = ""  # where NAME.md and NAME.json are written; "" = OUT
 
     def __post_init__(self) -> None:
         unknown = [m for m in self.models if m not in PRESETS]
@@ -552,11 +563,14 @@ def grid(cfg: GridConfig, progress: bool = True) -> dict:
               f"Intervals: 95% two-way bootstrap over seeds and configurations (configurations resampled within "
               f"their task, {cfg.resamples} replicates); McNemar's p pools the pairs of all seeds. Each cell's "
               f"numbers are in its record, {cells.records_dir}/CELL.json.\n\n")  # fmt: skip
-    cells.root.mkdir(parents=True, exist_ok=True)
-    (cells.root / f"{cfg.name}.md").write_text(header + table)
-    (cells.root / f"{cfg.name}.json").write_text(json.dumps(numbers, indent=2, default=float))
+    # A base row's cost includes the base's pretraining (the quickstart's recipe section reads it from here).
+    numbers["base_min"] = base_minutes(Path(cfg.base)) if base_fp else None
+    reports = Path(cfg.reports) if cfg.reports else cells.root
+    reports.mkdir(parents=True, exist_ok=True)
+    (reports / f"{cfg.name}.md").write_text(header + table)
+    (reports / f"{cfg.name}.json").write_text(json.dumps(numbers, indent=2, default=float))
     print(table)
-    print(f"report: {cells.root / (cfg.name + '.md')}")
+    print(f"report: {reports / (cfg.name + '.md')}")
     return {"table": table, "numbers": numbers}
 
 
