@@ -415,6 +415,8 @@ class _Cells:
         self.wants_heldout = bool(cfg.heldout) or cfg.heldout_demos > 0
         if self.records_dir.exists() and not self.records_dir.is_dir():
             raise RecordError(f"--records {self.records_dir} is a file, not a folder of cell records")
+        if cfg.reports and Path(cfg.reports).exists() and not Path(cfg.reports).is_dir():
+            raise ValueError(f"--reports {cfg.reports} is a file, not a folder for the reports")
         self.records: dict[str, dict] = {}
         self._data: Path | None = None
         self._base: Path | None = None
