@@ -83,7 +83,7 @@ def test_the_report_says_which_recipe_wins_and_its_cost(tmp_path):
     won = [grid_row("pi05", "base", 0.6, None), grid_row("acot", "base", 0.75, (0.15, 0.05, 0.25))]
     write_json(other, {"rows": won, "seeds": [0, 1], "configs": 150, "base_min": 10.0})
     text = "\n".join(recipe_section([tmp_path / "absent.json", grid, other], base, 60.0, 49.0))
-    assert f"({grid}; seeds [0]" in text and f"({other}; seeds [0, 1]" in text and "absent" not in text
+    assert f"report {grid} (seeds [0]" in text and f"report {other} (seeds [0, 1]" in text and "absent" not in text
     assert "| acot | base | frozen | 62.0 [52.0, 72.0] | +2.0 [-1.0, +5.0] | 125 (base 100) |" in text
     assert "| acot | base | frozen | 75.0 [65.0, 85.0] | +15.0 [+5.0, +25.0] | 35 (base 10) |" in text
     assert (

@@ -208,10 +208,11 @@ class QuickstartConfig:
     models: tuple[str, ...] = ("pi05", "acot")  # the baseline first
     budget: Budget = Budget()
     seed: int = 0
-    # `acot grid finetune`'s reports (NAME.json), for the report's recipe section: a grid run here, and the reports
+    # `acot grid`'s reports (NAME.json), for the report's recipe section: a grid run here, and the reports
     # committed with the project's records (rebuilt from them by README's commands); those not found are skipped.
     research: tuple[str, ...] = ("runs/research/finetune.json", "results/research/reports/finetune_scratch.json",
-                                 "results/research/reports/finetune_base.json")  # fmt: skip
+                                 "results/research/reports/finetune_base.json",
+                                 "results/research/reports/reference_base_vs_pi05.json")  # fmt: skip
     base_budget: str = "runs/base/budget.json"  # the base's cost, for a report that does not carry it (base_min)
     budget_min: float = 60.0  # the quickstart's wall-clock budget on 2 cores
 
@@ -253,8 +254,8 @@ def _recipe_table(numbers: dict, base_min: float) -> tuple[list[str], list[tuple
 
 
 def recipe_section(research: list[Path], base_budget: Path, budget_min: float, run_min: float) -> list[str]:
-    """The report's answer to "which recipe wins, and at what cost": every row of each of `acot grid finetune`'s
-    reports found in RESEARCH, with its paired difference to the baseline and its wall-clock (a base row adds the
+    """The report's answer to "which recipe wins, and at what cost": every row of each of `acot grid`'s reports
+    found in RESEARCH, with its paired difference to the baseline and its wall-clock (a base row adds the
     base's measured pretraining: the report's base_min, else BASE_BUDGET's), and the verdict over all of them;
     without any, where to get them. An unreadable report is named and left out; the files stay as they are."""
     head = ["## Which recipe wins", "",
@@ -279,11 +280,11 @@ def recipe_section(research: list[Path], base_budget: Path, budget_min: float, r
                 str(exc) if type(exc) is ValueError else f"a missing or malformed field ({type(exc).__name__}: {exc})"
             )
             warnings.warn(f"the report's recipe section leaves out {path}: {reason}", stacklevel=2)
-            lines += ["", f"The numbers of `acot grid finetune` ({path}) or of the base ({base_budget}) could not "
+            lines += ["", f"The numbers of the grid's report ({path}) or of the base ({base_budget}) could not "
                       f"be read: {reason}. Rerun the grid that wrote them: it reads its finished cells back and "
                       "writes them again."]  # fmt: skip
             continue
-        lines += ["", f"`acot grid finetune` ({path}; seeds {numbers.get('seeds', [])}, {numbers.get('configs')} "
+        lines += ["", f"The grid's report {path} (seeds {numbers.get('seeds', [])}, {numbers.get('configs')} "
                   "paired episode configurations) compares the recipes on the same data, steps and episodes:", "",
                   *table]  # fmt: skip
         winners += [(path, row, cost) for row, cost in won]
