@@ -240,6 +240,11 @@ def test_a_report_rebuilds_from_committed_records_alone(finished_grid, tmp_path,
     moved = grid(dataclasses.replace(fresh, reports=str(tmp_path / "reports")), progress=False)
     assert json.loads((tmp_path / "reports" / "finetune.json").read_text())["base_min"] is None
     assert (tmp_path / "reports" / "finetune.md").read_text().endswith(moved["table"])
+    bad = tmp_path / "bad-base"
+    bad.mkdir()
+    (bad / "budget.json").write_text("{not json")
+    with pytest.warns(UserWarning, match=r"base's cost is left out .*budget.json: not valid JSON"):
+        assert grid(dataclasses.replace(fresh, base=str(bad)), progress=False)["numbers"]["base_min"] is None
     with pytest.raises(ValueError, match=r"--reports .*finetune.md is a file, not a folder"):
         grid(dataclasses.replace(fresh, reports=str(tmp_path / "reports" / "finetune.md")), progress=False)
     with pytest.raises(RecordError, match=r"lacks its robustness rates \(level2_episodes1\), and the cell's"):

@@ -20,6 +20,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import shutil
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
@@ -164,7 +165,12 @@ def base_minutes(base: Path) -> float | None:
     or a committed copy of it), or above it (OUT/export, OUT/train/step_N); None where there is none."""
     for folder in (base, base.parent, base.parent.parent):
         if (folder / "budget.json").is_file():
-            return pretrain_minutes(folder / "budget.json")
+            try:
+                return pretrain_minutes(folder / "budget.json")
+            except (ValueError, TypeError) as exc:  # the report still comes, its base cost unknown
+                warnings.warn(f"the base's cost is left out of the report: {folder / 'budget.json'}: {exc}",
+                              stacklevel=2)  # fmt: skip
+                return None
     return None
 
 
