@@ -19,7 +19,6 @@ def short_run(tmp_path_factory):
         demos=1,
         budget=budget,
         research=(str(out / "no_grid.json"),),
-        base_budget=str(out / "no_base.json"),
     )
     return cfg, quickstart(cfg, progress=False)
 
@@ -59,13 +58,12 @@ def test_the_report_says_which_recipe_wins_and_its_cost(tmp_path):
     from acot.experiments import recipe_section
     from acot.files import write_json
 
-    grid, base = tmp_path / "finetune.json", tmp_path / "budget.json"
-    write_json(base, {"collect_s": 600.0, "train_s": 5400.0})
+    grid = tmp_path / "finetune.json"
     rows = [grid_row("pi05", "scratch", 0.5, None), grid_row("acot", "scratch", 0.52, (0.02, -0.05, 0.09)),
             grid_row("pi05", "base", 0.6, None), grid_row("acot", "base", 0.75, (0.15, 0.05, 0.25))]  # fmt: skip
-    write_json(grid, {"rows": rows, "seeds": [0], "configs": 150})
-    write_json(grid, {"rows": [*rows, grid_row("pi05", "base", 0.6, None)], "seeds": [0], "configs": 150})
-    text = "\n".join(recipe_section([grid], base, 60.0, 49.0))
+    write_json(grid, {"rows": [*rows, grid_row("pi05", "base", 0.6, None)], "seeds": [0], "configs": 150,
+                      "base_min": 100.0})  # fmt: skip
+    text = "\n".join(recipe_section([grid], 60.0, 49.0))
     assert text.count("| pi05 | base |") == 1  # pi0.5's one training under both recipes is listed once
     assert "| acot | base | frozen | 75.0 [65.0, 85.0] | +15.0 [+5.0, +25.0] | 125 (base 100) |" in text
     assert "| acot | scratch | frozen | 52.0 [42.0, 62.0] | +2.0 [-5.0, +9.0] | 25 |" in text
@@ -75,14 +73,14 @@ def test_the_report_says_which_recipe_wins_and_its_cost(tmp_path):
     )
     assert "acot from scratch** beats" not in text
     rows[3] = grid_row("acot", "base", 0.62, (0.02, -0.01, 0.05))
-    write_json(grid, {"rows": rows, "seeds": [0], "configs": 150})
-    assert "**No ACoT recipe beats the baseline**" in "\n".join(recipe_section([grid], base, 60.0, 49.0))
-    # Several reports (a grid run here, the committed ones): each is listed with its own rows, a report's own base
-    # cost (base_min) comes before BASE's, reports not found are skipped, and a win in any one is named.
+    write_json(grid, {"rows": rows, "seeds": [0], "configs": 150, "base_min": 100.0})
+    assert "**No ACoT recipe beats the baseline**" in "\n".join(recipe_section([grid], 60.0, 49.0))
+    # Several reports (a grid run here, the committed ones): each is listed with its own rows and its own base
+    # cost (base_min), reports not found are skipped, and a win in any one is named.
     other = tmp_path / "finetune_base.json"
     won = [grid_row("pi05", "base", 0.6, None), grid_row("acot", "base", 0.75, (0.15, 0.05, 0.25))]
     write_json(other, {"rows": won, "seeds": [0, 1], "configs": 150, "base_min": 10.0})
-    text = "\n".join(recipe_section([tmp_path / "absent.json", grid, other], base, 60.0, 49.0))
+    text = "\n".join(recipe_section([tmp_path / "absent.json", grid, other], 60.0, 49.0))
     assert f"report {grid} (seeds [0]" in text and f"report {other} (seeds [0, 1]" in text and "absent" not in text
     assert "| acot | base | frozen | 62.0 [52.0, 72.0] | +2.0 [-1.0, +5.0] | 125 (base 100) |" in text
     assert "| acot | base | frozen | 75.0 [65.0, 85.0] | +15.0 [+5.0, +25.0] | 35 (base 10) |" in text
@@ -90,15 +88,22 @@ def test_the_report_says_which_recipe_wins_and_its_cost(tmp_path):
         "**acot from base** (finetune_base.json) beats the baseline" in text and "35 min per model, which fits" in text
     )
     assert "No ACoT recipe" not in text
-    none = "\n".join(recipe_section([tmp_path / "absent.json"], base, 60.0, 49.0))
+    # A report that does not record its base's cost (base_min null) claims no cost for its base rows: it never
+    # borrows another base's, and never says a win fits the budget.
+    write_json(other, {"rows": won, "seeds": [0], "configs": 150, "base_min": None})
+    text = "\n".join(recipe_section([other], 60.0, 49.0))
+    assert "| acot | base | frozen | 75.0 [65.0, 85.0] | +15.0 [+5.0, +25.0] | 25 + base (not recorded) |" in text
+    assert "beats the baseline: paired difference +15.0 [+5.0, +25.0] points, at a cost this report cannot give" in text
+    assert "min per model" not in text
+    none = "\n".join(recipe_section([tmp_path / "absent.json"], 60.0, 49.0))
     assert f"its reports ({tmp_path / 'absent.json'}) were not found" in none
     # Unreadable numbers leave the section out with the reason; the report still comes and the file is untouched.
     missing = json.dumps({"rows": [{"model": "acot"}], "seeds": [0]})
     for broken, reason in (('{"rows": [', "not valid JSON"), (missing, "malformed field (KeyError: 'init')")):
         grid.write_text(broken)
         with pytest.warns(UserWarning, match="recipe section leaves out"):
-            text = "\n".join(recipe_section([grid], base, 60.0, 49.0))
-        assert f"({grid}) or of the base ({base}) could not be read" in text and reason in text
+            text = "\n".join(recipe_section([grid], 60.0, 49.0))
+        assert f"({grid}) could not be read" in text and reason in text
         assert "| acot |" not in text and grid.read_text() == broken
 
 

@@ -213,7 +213,6 @@ class QuickstartConfig:
     research: tuple[str, ...] = ("runs/research/finetune.json", "results/research/reports/finetune_scratch.json",
                                  "results/research/reports/finetune_base.json",
                                  "results/research/reports/reference_base_vs_pi05.json")  # fmt: skip
-    base_budget: str = "runs/base/budget.json"  # the base's cost, for a report that does not carry it (base_min)
     budget_min: float = 60.0  # the quickstart's wall-clock budget on 2 cores
 
 
@@ -233,31 +232,38 @@ def pretrain_minutes(budget_file: Path) -> float | None:
     return (float(b.get("collect_s", 0.0)) + float(b.get("train_s", 0.0))) / 60
 
 
-def _recipe_table(numbers: dict, base_min: float) -> tuple[list[str], list[tuple[dict, float]]]:
-    """The recipe section's table rows and its winners (row, cost per model in minutes) from the grid's numbers."""
+def _recipe_table(numbers: dict) -> tuple[list[str], list[tuple[dict, float | None]]]:
+    """The recipe section's table rows and its winners (row, cost per model in minutes) from the grid's numbers.
+    A base row's cost adds the base's pretraining, the report's base_min; a report without it (its grid ran where
+    the base's budget.json was not) leaves that cost unknown (None) rather than borrowing another base's."""
     lines = ["| model | start | LLM | overall (%) [95% CI] | vs baseline, paired [95% CI] | cost per model (min) |",
              "|---|---|---|---|---|---|"]  # fmt: skip
     winners, seen = [], set()
+    base_min = numbers.get("base_min")
     for row in numbers["rows"]:
         same = (row["model"], row["init"], row["frozen_llm"])
         if same in seen:  # one training listed under both recipes (pi0.5 trains its LLM in each)
             continue
         seen.add(same)
-        cost = row["train_min"] + row["eval_min"] + (base_min if row["init"] == "base" else 0.0)
+        cost = float(row["train_min"]) + float(row["eval_min"])
+        shown = f"{cost:.0f}"
+        if row["init"] == "base":
+            cost = None if base_min is None else cost + float(base_min)
+            shown = f"{shown} + base (not recorded)" if cost is None else f"{cost:.0f} (base {float(base_min):.0f})"
         versus = row.get("vs_baseline")
         lines.append(f"| {row['model']} | {row['init']} | {'frozen' if row['frozen_llm'] else 'trained'} | "
                      f"{pct_interval(row['overall'])} | {pct_interval(versus, signed=True) if versus else '-'} | "
-                     f"{cost:.0f}{f' (base {base_min:.0f})' if row['init'] == 'base' else ''} |")  # fmt: skip
+                     f"{shown} |")  # fmt: skip
         if versus and versus["ci95"][0] > 0:
             winners.append((row, cost))
     return lines, winners
 
 
-def recipe_section(research: list[Path], base_budget: Path, budget_min: float, run_min: float) -> list[str]:
+def recipe_section(research: list[Path], budget_min: float, run_min: float) -> list[str]:
     """The report's answer to "which recipe wins, and at what cost": every row of each of `acot grid`'s reports
     found in RESEARCH, with its paired difference to the baseline and its wall-clock (a base row adds the
-    base's measured pretraining: the report's base_min, else BASE_BUDGET's), and the verdict over all of them;
-    without any, where to get them. An unreadable report is named and left out; the files stay as they are."""
+    base's measured pretraining, the report's base_min), and the verdict over all of them; without any, where to
+    get them. An unreadable report is named and left out; the files stay as they are."""
     head = ["## Which recipe wins", "",
             f"This run trains both models from scratch: that recipe fits the quickstart's {budget_min:.0f}-minute "
             f"budget on 2 cores (this run: {run_min:.0f} min)."]  # fmt: skip
@@ -271,18 +277,14 @@ def recipe_section(research: list[Path], base_budget: Path, budget_min: float, r
     for path in found:
         try:
             numbers = read_json(path)
-            base_min = numbers.get("base_min")
-            if base_min is None:
-                base_min = pretrain_minutes(base_budget) or 0.0
-            table, won = _recipe_table(numbers, float(base_min))
+            table, won = _recipe_table(numbers)
         except (ValueError, KeyError, TypeError, IndexError) as exc:  # the report still comes
             reason = (
                 str(exc) if type(exc) is ValueError else f"a missing or malformed field ({type(exc).__name__}: {exc})"
             )
             warnings.warn(f"the report's recipe section leaves out {path}: {reason}", stacklevel=2)
-            lines += ["", f"The numbers of the grid's report ({path}) or of the base ({base_budget}) could not "
-                      f"be read: {reason}. Rerun the grid that wrote them: it reads its finished cells back and "
-                      "writes them again."]  # fmt: skip
+            lines += ["", f"The numbers of the grid's report ({path}) could not be read: {reason}. Rerun the grid "
+                      "that wrote them: it reads its finished cells back and writes them again."]  # fmt: skip
             continue
         lines += ["", f"The grid's report {path} (seeds {numbers.get('seeds', [])}, {numbers.get('configs')} "
                   "paired episode configurations) compares the recipes on the same data, steps and episodes:", "",
@@ -293,11 +295,15 @@ def recipe_section(research: list[Path], base_budget: Path, budget_min: float, r
         lines.append("**No ACoT recipe beats the baseline** at the same start and recipe: every paired interval "
                      "includes zero or lies below it.")  # fmt: skip
     for path, row, cost in winners:
-        fits = "fits" if cost <= budget_min else "does not fit"
         diff = pct_interval(row["vs_baseline"], signed=True)
+        if cost is None:
+            price = ("at a cost this report cannot give: it does not record the base's pretraining (rerun its grid "
+                     "with the base's budget.json beside the base)")  # fmt: skip
+        else:
+            price = (f"at {cost:.0f} min per model, which {'fits' if cost <= budget_min else 'does not fit'} the "
+                     f"{budget_min:.0f}-minute budget")  # fmt: skip
         lines.append(f"**{row['model']} from {row['init']}** ({path.name}) beats the baseline: paired difference "
-                     f"{diff} points, at {cost:.0f} min per model, which {fits} the {budget_min:.0f}-minute "
-                     "budget.")  # fmt: skip
+                     f"{diff} points, {price}.")  # fmt: skip
     return [*lines, ""]
 
 
@@ -365,7 +371,7 @@ def quickstart(cfg: QuickstartConfig, progress: bool = True) -> dict:
           for m, r in results.items()),
         f"| total (the stages' sum) | {timing['total_s']:.0f} s |", "",
         *(f"- {m}: [evaluation report]({Cell(m, m, cfg.seed).folder}/eval/report.md)" for m in cfg.models), "",
-        *recipe_section([Path(p) for p in cfg.research], Path(cfg.base_budget), cfg.budget_min, timing["total_s"] / 60),
+        *recipe_section([Path(p) for p in cfg.research], cfg.budget_min, timing["total_s"] / 60),
     ]  # fmt: skip
     (root / "report.md").write_text("\n".join(lines) + "\n")
     (root / "results.json").write_text(json.dumps({"results": results, "timing": timing}, indent=2))
