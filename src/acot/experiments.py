@@ -223,15 +223,6 @@ def pct_interval(stat: dict, signed: bool = False) -> str:
     return f"{100 * stat['mean']:{f}} [{100 * lo:{f}}, {100 * hi:{f}}]"
 
 
-def pretrain_minutes(budget_file: Path) -> float | None:
-    """The base's measured cost in minutes (collection + training) from `acot pretrain`'s budget.json; None
-    without the file."""
-    if not budget_file.is_file():
-        return None
-    b = read_json(budget_file)
-    return (float(b.get("collect_s", 0.0)) + float(b.get("train_s", 0.0))) / 60
-
-
 def _recipe_table(numbers: dict) -> tuple[list[str], list[tuple[dict, float | None]]]:
     """The recipe section's table rows and its winners (row, cost per model in minutes) from the grid's numbers.
     A base row's cost adds the base's pretraining, the report's base_min; a report without it (its grid ran where

@@ -36,7 +36,6 @@ from acot.experiments import (
     eval_config,
     finished,
     pct_interval,
-    pretrain_minutes,
     timed_cell,
     timed_dataset,
     timed_train,
@@ -161,12 +160,14 @@ def export_base(ckpt: Path, out: Path) -> Path:
 
 
 def base_minutes(base: Path) -> float | None:
-    """The base's measured pretraining in minutes, from the budget.json of `acot pretrain`'s OUT: BASE itself (OUT
-    or a committed copy of it), or above it (OUT/export, OUT/train/step_N); None where there is none."""
+    """The base's measured pretraining in minutes (collection + training), from the budget.json of `acot
+    pretrain`'s OUT: BASE itself (OUT or a committed copy of it), or above it (OUT/export, OUT/train/step_N); None
+    where there is none."""
     for folder in (base, base.parent, base.parent.parent):
         if (folder / "budget.json").is_file():
             try:
-                return pretrain_minutes(folder / "budget.json")
+                spent = read_json(folder / "budget.json")
+                return (float(spent.get("collect_s", 0.0)) + float(spent.get("train_s", 0.0))) / 60
             except (ValueError, TypeError) as exc:  # the report still comes, its base cost unknown
                 warnings.warn(f"the base's cost is left out of the report: {folder / 'budget.json'}: {exc}",
                               stacklevel=2)  # fmt: skip
