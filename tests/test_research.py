@@ -245,6 +245,9 @@ def test_a_report_rebuilds_from_committed_records_alone(finished_grid, tmp_path,
     (bad / "budget.json").write_text("{not json")
     with pytest.warns(UserWarning, match=r"base's cost is left out .*budget.json: not valid JSON"):
         assert grid(dataclasses.replace(fresh, base=str(bad)), progress=False)["numbers"]["base_min"] is None
+    (bad / "budget.json").write_text("[1, 2]")  # valid JSON, but not the object `acot pretrain` writes
+    with pytest.warns(UserWarning, match=r"left out .*budget.json: expected a JSON object at the top level, got list"):
+        assert grid(dataclasses.replace(fresh, base=str(bad)), progress=False)["numbers"]["base_min"] is None
     with pytest.raises(ValueError, match=r"--reports .*finetune.md is a file, not a folder"):
         grid(dataclasses.replace(fresh, reports=str(tmp_path / "reports" / "finetune.md")), progress=False)
     with pytest.raises(RecordError, match=r"lacks its robustness rates \(level2_episodes1\), and the cell's"):
