@@ -212,7 +212,7 @@ class QuickstartConfig:
     # committed with the project's records (rebuilt from them by README's commands); those not found are skipped.
     research: tuple[str, ...] = ("runs/research/finetune.json", "results/research/reports/finetune_scratch.json",
                                  "results/research/reports/finetune_base.json",
-                                 "results/research/reports/reference_base_vs_pi05.json")  # fmt: skip
+                                 "results/research/reports/reference_base_vs_pi05_seeds01.json")  # fmt: skip
     budget_min: float = 60.0  # the quickstart's wall-clock budget on 2 cores
 
 
