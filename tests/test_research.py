@@ -242,12 +242,14 @@ def test_a_report_rebuilds_from_committed_records_alone(finished_grid, tmp_path,
     assert (tmp_path / "reports" / "finetune.md").read_text().endswith(moved["table"])
     bad = tmp_path / "bad-base"
     bad.mkdir()
-    (bad / "budget.json").write_text("{not json")
-    with pytest.warns(UserWarning, match=r"base's cost is left out .*budget.json: not valid JSON"):
-        assert grid(dataclasses.replace(fresh, base=str(bad)), progress=False)["numbers"]["base_min"] is None
-    (bad / "budget.json").write_text("[1, 2]")  # valid JSON, but not the object `acot pretrain` writes
-    with pytest.warns(UserWarning, match=r"left out .*budget.json: expected a JSON object at the top level, got list"):
-        assert grid(dataclasses.replace(fresh, base=str(bad)), progress=False)["numbers"]["base_min"] is None
+    cases = {"{not json": "not valid JSON",
+             "[1, 2]": "expected a JSON object at the top level, got list",  # valid JSON, not pretrain's object
+             '{"collect_s": "fast", "train_s": 60}': "collect_s and train_s must be numbers"}  # fmt: skip
+    for text, problem in cases.items():
+        (bad / "budget.json").write_text(text)
+        with pytest.warns(UserWarning, match=rf"cost is left out of the report: [^ ]*budget.json: {problem}") as got:
+            assert grid(dataclasses.replace(fresh, base=str(bad)), progress=False)["numbers"]["base_min"] is None
+        assert [str(w.message).count("budget.json") for w in got] == [1], "the file is named once"
     with pytest.raises(ValueError, match=r"--reports .*finetune.md is a file, not a folder"):
         grid(dataclasses.replace(fresh, reports=str(tmp_path / "reports" / "finetune.md")), progress=False)
     with pytest.raises(RecordError, match=r"lacks its robustness rates \(level2_episodes1\), and the cell's"):

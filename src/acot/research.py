@@ -164,14 +164,18 @@ def base_minutes(base: Path) -> float | None:
     pretrain`'s OUT: BASE itself (OUT or a committed copy of it), or above it (OUT/export, OUT/train/step_N); None
     where there is none."""
     for folder in (base, base.parent, base.parent.parent):
-        if (folder / "budget.json").is_file():
+        budget = folder / "budget.json"
+        if not budget.is_file():
+            continue
+        try:  # read_json's errors name the file; the numbers' do not
+            spent = read_json(budget)
             try:
-                spent = read_json(folder / "budget.json")
                 return (float(spent.get("collect_s", 0.0)) + float(spent.get("train_s", 0.0))) / 60
-            except (ValueError, TypeError) as exc:  # the report still comes, its base cost unknown
-                warnings.warn(f"the base's cost is left out of the report: {folder / 'budget.json'}: {exc}",
-                              stacklevel=2)  # fmt: skip
-                return None
+            except (ValueError, TypeError) as exc:
+                raise ValueError(f"{budget}: collect_s and train_s must be numbers of seconds ({exc})") from None
+        except ValueError as exc:  # the report still comes, its base cost unknown
+            warnings.warn(f"the base's cost is left out of the report: {exc}", stacklevel=2)
+            return None
     return None
 
 
