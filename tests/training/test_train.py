@@ -80,6 +80,8 @@ def test_resume_matches_an_uninterrupted_run(dataset, tmp_path):
     resumed = train(config(dataset, tmp_path / "split", resume=True), progress=False)["losses"]
     assert len(resumed) == 10
     torch.testing.assert_close(torch.tensor(first["losses"][:10] + resumed), torch.tensor(full), rtol=1e-4, atol=1e-5)
+    # The interrupted session's rows past step 10 are the resumed run's to log: every step once, in both logs.
+    assert _logged_steps(tmp_path / "split") == ([5, 10, 15, 20], [5, 10, 15, 20])
     # Each checkpoint records the training wall-clock up to it; the resumed session adds to the first's.
     at_10, at_20 = training_seconds(tmp_path / "split/step_000010"), training_seconds(tmp_path / "split/step_000020")
     assert 0 < at_10 < at_20
@@ -88,14 +90,27 @@ def test_resume_matches_an_uninterrupted_run(dataset, tmp_path):
     state = json.loads(state_file.read_text())
     state_file.write_text(json.dumps({k: v for k, v in state.items() if k != "train_s"}))
     shutil.rmtree(tmp_path / "split/step_000020")
+    with (tmp_path / "split/metrics.jsonl").open("a") as f:  # a kill mid-write leaves a torn line
+        f.write('{"step": 25, "lo')
     train(config(dataset, tmp_path / "split", resume=True), progress=False)
     assert training_seconds(tmp_path / "split/step_000020") is None
+    assert _logged_steps(tmp_path / "split") == ([5, 10, 15, 20], [5, 10, 15, 20])
     # A record that is not seconds is named, for the reader and for a resume alike.
     state_file.write_text(json.dumps(state | {"train_s": "soon"}))
     with pytest.raises(CheckpointError, match=r"step_000010/train_state.json: train_s='soon' is not a number"):
         training_seconds(tmp_path / "split/step_000010")
     with pytest.raises(CheckpointError, match="train_s='soon'"):
         ckpt_mod.load_training_state(tmp_path / "split/step_000010")
+
+
+def _logged_steps(run) -> tuple[list[int], list[int]]:
+    """The steps of metrics.jsonl and of the loss TensorBoard shows."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    events = EventAccumulator(str(run / "tensorboard"))
+    events.Reload()
+    rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+    return [r["step"] for r in rows], [e.step for e in events.Scalars("train/loss")]
 
 
 def test_existing_run_is_not_overwritten(dataset, tmp_path):

@@ -7,16 +7,44 @@ import os
 from pathlib import Path
 
 
-class MetricsLogger:
-    """log(row) with row["step"] and scalar values; writes from rank 0 only (the caller decides)."""
+def keep_rows_through(path: Path, step: int) -> None:
+    """Cut metrics.jsonl back to the rows of steps up to STEP, where a run resumes: the rows after it are an
+    interrupted session's, past its last checkpoint, and the resumed run logs those steps again. A torn last line
+    (a kill mid-write) goes with them. The file is replaced atomically, and only when something is cut."""
+    if not path.is_file():
+        return
+    lines = path.read_text().splitlines(keepends=True)
+    kept = []
+    for line in lines:
+        try:
+            row = json.loads(line)
+        except ValueError:
+            break
+        if not isinstance(row, dict) or not isinstance(row.get("step"), int) or row["step"] > step:
+            break
+        kept.append(line if line.endswith("\n") else line + "\n")
+    if kept != lines:
+        tmp = path.with_suffix(".jsonl.tmp")
+        tmp.write_text("".join(kept))
+        os.replace(tmp, path)
 
-    def __init__(self, out_dir: Path, tensorboard: bool = True, wandb: bool = False, config: dict | None = None):
+
+class MetricsLogger:
+    """log(row) with row["step"] and scalar values; writes from rank 0 only (the caller decides). START is the
+    step the run begins at (a resumed run's checkpoint): rows and TensorBoard events of later steps, left by an
+    interrupted session, are dropped, so each step is logged once."""
+
+    def __init__(
+        self, out_dir: Path, tensorboard: bool = True, wandb: bool = False, config: dict | None = None, start: int = 0
+    ):
+        keep_rows_through(out_dir / "metrics.jsonl", start)
         self.jsonl = (out_dir / "metrics.jsonl").open("a")
         self.tb = None
         if tensorboard:
             from torch.utils.tensorboard import SummaryWriter
 
-            self.tb = SummaryWriter(log_dir=str(out_dir / "tensorboard"))
+            # purge_step: TensorBoard hides the earlier files' events from this step on.
+            self.tb = SummaryWriter(log_dir=str(out_dir / "tensorboard"), purge_step=start + 1)
         self.wandb = None
         if wandb:
             try:

@@ -262,7 +262,7 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
         persistent_workers=cfg.num_workers > 0,
     )
     forward = layout.forward
-    metrics = MetricsLogger(out_dir, cfg.tensorboard, cfg.wandb, config_json) if rank == 0 else None
+    metrics = MetricsLogger(out_dir, cfg.tensorboard, cfg.wandb, config_json, start) if rank == 0 else None
     losses, last = [], None
     autocast = torch.autocast("cuda", dtype=torch.bfloat16) if device.type == "cuda" else contextlib.nullcontext()
     bar = tqdm(total=cfg.steps, initial=start, disable=not progress or rank > 0, desc="train", dynamic_ncols=True)
