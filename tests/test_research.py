@@ -22,6 +22,7 @@ from acot.research import (
     export_base,
     grid,
     grid_cell,
+    grid_tables,
     pretrain,
     pretrain_tasks,
     resolve_base,
@@ -148,6 +149,31 @@ def test_grid_cells_share_equal_trainings():
         GridConfig(baseline="pi0")
     with pytest.raises(ValueError, match="recipes"):
         GridConfig(recipes=("frozen",))
+
+
+def test_grid_tables_show_a_training_of_two_recipes_once():
+    cfg = GridConfig(models=("pi05", "acot"), inits=("scratch", "base"), recipes=("official", "trainable"),
+                     seeds=(0,), tasks=("reach-v3",), resamples=200)  # fmt: skip
+    errors = {"heldout": "h", "frames": 4, "errors": {"head": 0.5, "reference": 0.25, "reference_rms": [0.5]}}
+    results = {}
+    for k, (model, init, recipe) in enumerate(cfg.rows()):
+        outcomes = {("reach-v3", e): (e + k) % 3 == 0 for e in range(12)}
+        results[(model, init, recipe)] = [{"outcomes": outcomes, "timing": {"train_s": 60.0, "eval_s": 6.0},
+                                           "action_errors": errors}]  # fmt: skip
+    table, numbers = grid_tables(cfg, results)
+    lines = table.splitlines()
+    # pi0.5 trains its LLM under both recipes: one training, so one line in each of the three tables ...
+    assert sum(line.startswith("| pi05 | base | trained |") for line in lines) == 2  # success, action errors
+    assert sum(line.startswith("| pi05 | scratch | trained |") for line in lines) == 2
+    assert sum(line.startswith("| pi05 | trained |") for line in lines) == 1  # the base's effect
+    # ... while ACoT's two recipes are two trainings, each listed.
+    assert sum(line.startswith("| acot | base | frozen |") for line in lines) == 2
+    assert sum(line.startswith("| acot | base | trained |") for line in lines) == 2
+    assert [line.startswith(("| acot | frozen |", "| acot | trained |")) for line in lines].count(True) == 2
+    # The numbers keep a row per recipe, so every recipe's comparison finds its baseline.
+    assert [(r["model"], r["init"], r["recipe"]) for r in numbers["rows"]] == cfg.rows()
+    assert all("vs_baseline" in r for r in numbers["rows"] if r["model"] == "acot")
+    assert len(numbers["base_effect"]) == 4 and len(numbers["action_errors"]) == 8
 
 
 @pytest.fixture(scope="module")
