@@ -334,14 +334,10 @@ def grid_tables(cfg: GridConfig, results: dict[tuple[str, str, str], list[dict]]
             "only this / only baseline", "McNemar p", "train / eval (min)"]  # fmt: skip
     text = [f"## {cfg.name}: success (%) over seeds {list(cfg.seeds)} and {len(configs)} episode configurations", "",
             "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]  # fmt: skip
-    shown: set[tuple[str, str, bool]] = set()  # (model, init, frozen LLM): one training, one line
-
-    def first(model: str, init: str, recipe: str) -> bool:
-        same = (model, init, frozen_llm(model, recipe))
-        new = same not in shown
-        shown.add(same)
-        return new
-
+    trainings: dict[str, tuple[str, str, str]] = {}  # the cell's name says what was trained: its first row lists it
+    for row in mats:
+        trainings.setdefault(grid_cell(cfg, *row, cfg.seeds[0]).name, row)
+    listed = set(trainings.values())
     for (model, init, recipe), m in mats.items():
         runs = results[(model, init, recipe)]
         per_task = [float(m[:, [t == task for t in tasks_of]].mean()) for task in cfg.tasks]
@@ -359,18 +355,17 @@ def grid_tables(cfg: GridConfig, results: dict[tuple[str, str, str], list[dict]]
             cells += ["-", "-", "-"]
         cells.append(f"{row['train_min']:.1f} / {row['eval_min']:.1f}")
         numbers["rows"].append(row)
-        if first(model, init, recipe):
+        if (model, init, recipe) in listed:
             text.append("| " + " | ".join(cells) + " |")
     text.append("")
     pairs = [(model, recipe) for model, init, recipe in mats if init == "base" and (model, "scratch", recipe) in mats]
     if pairs:
         text += ["### the base's effect: base minus scratch, paired (%)", "",
                  "| model | LLM | base - scratch [95% CI] |", "|---|---|---|"]  # fmt: skip
-        shown.clear()
         for model, recipe in pairs:
             stat = paired_bootstrap(mats[(model, "base", recipe)], mats[(model, "scratch", recipe)], **boot)
             numbers["base_effect"].append({"model": model, "recipe": recipe, "difference": stat})
-            if first(model, "base", recipe):
+            if (model, "base", recipe) in listed:
                 text.append(f"| {model} | {_llm(model, recipe)} | {pct_interval(stat, signed=True)} |")
         text.append("")
     measured = {row: runs for row, runs in results.items() if all("action_errors" in r for r in runs)}
@@ -378,7 +373,6 @@ def grid_tables(cfg: GridConfig, results: dict[tuple[str, str, str], list[dict]]
         text += ["### held-out action errors (normalized MSE in each model's own normalization, mean over seeds)", "",
                  "| model | start | LLM | head | head, true reference | EAR reference | EAR reference RMS per dim |",
                  "|---|---|---|---|---|---|---|"]  # fmt: skip
-        shown.clear()
         for (model, init, recipe), runs in measured.items():
             errs = [r["action_errors"]["errors"] for r in runs]
             keys = [k for k in ("head", "head_true_ref", "reference") if all(k in e for e in errs)]
@@ -388,7 +382,7 @@ def grid_tables(cfg: GridConfig, results: dict[tuple[str, str, str], list[dict]]
                                                             "reference_rms": rms})  # fmt: skip
             cells = [f"{mean[k]:.4f}" if k in mean else "-" for k in ("head", "head_true_ref", "reference")]
             cells.append(" ".join(f"{x:.3f}" for x in rms) or "-")
-            if first(model, init, recipe):
+            if (model, init, recipe) in listed:
                 text.append(f"| {model} | {init} | {_llm(model, recipe)} | " + " | ".join(cells) + " |")
         text.append("")
     return "\n".join(text), numbers
