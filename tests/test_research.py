@@ -6,6 +6,7 @@ import json
 import shutil
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 from safetensors.torch import load_file
@@ -160,6 +161,8 @@ def test_grid_tables_show_a_training_of_two_recipes_once():
         outcomes = {("reach-v3", e): (e + k) % 3 == 0 for e in range(12)}
         results[(model, init, recipe)] = [{"outcomes": outcomes, "timing": {"train_s": 60.0, "eval_s": 6.0},
                                            "action_errors": errors}]  # fmt: skip
+    # ACoT all trainable from the base wins 4 configurations its official run loses and loses 2 it wins.
+    results[("acot", "base", "trainable")][0]["outcomes"] = {("reach-v3", e): e % 2 == 0 for e in range(12)}
     table, numbers = grid_tables(cfg, results)
     lines = table.splitlines()
     # pi0.5 trains its LLM under both recipes: one training, so one line in each of the three tables ...
@@ -174,6 +177,16 @@ def test_grid_tables_show_a_training_of_two_recipes_once():
     assert [(r["model"], r["init"], r["recipe"]) for r in numbers["rows"]] == cfg.rows()
     assert all("vs_baseline" in r for r in numbers["rows"] if r["model"] == "acot")
     assert len(numbers["base_effect"]) == 4 and len(numbers["action_errors"]) == 8
+    # The recipe's effect pairs ACoT's two trainings of one start (pi0.5's recipes are one training: no row).
+    effect = {(e["model"], e["init"]): e for e in numbers["recipe_effect"]}
+    assert sorted(effect) == [("acot", "base"), ("acot", "scratch")]
+    a, b = (np.array([[results[("acot", "base", r)][0]["outcomes"][("reach-v3", e)] for e in range(12)]])
+            for r in ("trainable", "official"))  # fmt: skip
+    mc = effect[("acot", "base")]["mcnemar"]
+    assert (mc["a_only"], mc["b_only"]) == (int((a & ~b).sum()), int((~a & b).sum())) == (4, 2)
+    assert effect[("acot", "base")]["difference"]["mean"] == pytest.approx(a.mean() - b.mean())
+    assert "| acot | base | +16.7 [" in table and "| 4 / 2 | 0.688 |" in table
+    assert "| model | start | trainable - official [95% CI] | only trainable / only official | McNemar p |" in lines
 
 
 @pytest.fixture(scope="module")

@@ -319,17 +319,43 @@ def _mean_timing(runs: list[dict], key: str) -> float:
     return float(np.mean([r["timing"].get(key, np.nan) for r in runs])) / 60
 
 
+def _effect_table(
+    title: str, what: str, label: str, pairs: list, mats: dict, boot: dict, listed: set, out: list
+) -> list[str]:
+    """Markdown lines of one row per (a, b) pair of rows of one model, a minus b paired by configuration and seed,
+    with the discordant pairs and McNemar's exact p; LABEL is the column telling the pairs apart ("LLM": the
+    recipe, "start": the start). Each pair's numbers are appended to OUT. No pairs: no lines."""
+    if not pairs:
+        return []
+    only = " / ".join(f"only {side}" for side in what.split(" - "))
+    text = [f"### {title}, paired (%)", "", f"| model | {label} | {what} [95% CI] | {only} | McNemar p |",
+            "|---|---|---|---|---|"]  # fmt: skip
+    for a, b in pairs:
+        (model, init, recipe), mc = a, mcnemar_exact(mats[a], mats[b])
+        stat = paired_bootstrap(mats[a], mats[b], **boot)
+        out.append({"model": model, "init": init, "recipe": recipe, "versus": list(b), "difference": stat,
+                    "mcnemar": mc})  # fmt: skip
+        if a in listed:
+            which = _llm(model, recipe) if label == "LLM" else init
+            text.append(
+                f"| {model} | {which} | {pct_interval(stat, signed=True)} | {mc['a_only']} / "
+                f"{mc['b_only']} | {mc['p']:.3g} |"
+            )
+    return [*text, ""]
+
+
 def grid_tables(cfg: GridConfig, results: dict[tuple[str, str, str], list[dict]]) -> tuple[str, dict]:
     """The report (markdown) and its numbers: one row per (model, start, recipe) with per-task success (mean over
     seeds), overall success with its two-way bootstrap interval, the paired difference against the baseline at
     the same start and recipe, the discordant pairs and McNemar's exact p, and wall-clock; then the effect of the
-    base per model and recipe; then the held-out action errors when measured. A training listed under two recipes
-    (pi0.5 trains its LLM in each) is one line of each table; the numbers keep a row per recipe."""
+    base per model and recipe, and of the recipe (all trainable minus LLM frozen) per ACoT model and start; then
+    the held-out action errors when measured. A training listed under two recipes (pi0.5 trains its LLM in each)
+    is one line of each table; the numbers keep a row per recipe."""
     configs = sorted(next(iter(results.values()))[0]["outcomes"])
     tasks_of = [task for task, _ in configs]
     boot = dict(strata=tasks_of, resamples=cfg.resamples)
     mats = {row: _matrix(runs, configs) for row, runs in results.items()}
-    numbers: dict = {"rows": [], "base_effect": [], "configs": len(configs), "seeds": list(cfg.seeds)}
+    numbers: dict = {"rows": [], "configs": len(configs), "seeds": list(cfg.seeds)}
     head = ["model", "start", "LLM", *cfg.tasks, "overall [95% CI]", f"vs {cfg.baseline} [95% CI]",
             "only this / only baseline", "McNemar p", "train / eval (min)"]  # fmt: skip
     text = [f"## {cfg.name}: success (%) over seeds {list(cfg.seeds)} and {len(configs)} episode configurations", "",
@@ -358,16 +384,19 @@ def grid_tables(cfg: GridConfig, results: dict[tuple[str, str, str], list[dict]]
         if (model, init, recipe) in listed:
             text.append("| " + " | ".join(cells) + " |")
     text.append("")
-    pairs = [(model, recipe) for model, init, recipe in mats if init == "base" and (model, "scratch", recipe) in mats]
-    if pairs:
-        text += ["### the base's effect: base minus scratch, paired (%)", "",
-                 "| model | LLM | base - scratch [95% CI] |", "|---|---|---|"]  # fmt: skip
-        for model, recipe in pairs:
-            stat = paired_bootstrap(mats[(model, "base", recipe)], mats[(model, "scratch", recipe)], **boot)
-            numbers["base_effect"].append({"model": model, "recipe": recipe, "difference": stat})
-            if (model, "base", recipe) in listed:
-                text.append(f"| {model} | {_llm(model, recipe)} | {pct_interval(stat, signed=True)} |")
-        text.append("")
+    pairs = [((model, "base", recipe), (model, "scratch", recipe)) for model, init, recipe in mats
+             if init == "base" and (model, "scratch", recipe) in mats]  # fmt: skip
+    text += _effect_table("the base's effect: base minus scratch", "base - scratch", "LLM", pairs, mats, boot,
+                          listed, numbers.setdefault("base_effect", []))  # fmt: skip
+    # Only where the recipes are two trainings: ACoT models, whose official recipe freezes the LLM.
+    pairs = [
+        ((model, init, "trainable"), (model, init, "official"))
+        for model, init, recipe in mats
+        if recipe == "trainable" and frozen_llm(model, "official") and (model, init, "official") in mats
+    ]
+    text += _effect_table("the recipe's effect: everything trainable minus the official recipe (LLM frozen)",
+                          "trainable - official", "start", pairs, mats, boot, listed,
+                          numbers.setdefault("recipe_effect", []))  # fmt: skip
     measured = {row: runs for row, runs in results.items() if all("action_errors" in r for r in runs)}
     if measured:
         text += ["### held-out action errors (normalized MSE in each model's own normalization, mean over seeds)", "",
