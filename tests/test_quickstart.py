@@ -69,9 +69,10 @@ def test_the_report_says_which_recipe_wins_and_its_cost(tmp_path):
     assert "| acot | scratch | frozen | 52.0 [42.0, 62.0] | +2.0 [-5.0, +9.0] | 25 |" in text
     # Only the paired interval above zero wins; its cost counts the base's pretraining.
     assert (
-        "**acot from base** (finetune.json) beats the baseline" in text and "does not fit the 60-minute budget" in text
+        "**acot from base, LLM frozen** (finetune.json) beats the baseline" in text
+        and "does not fit the 60-minute budget" in text
     )
-    assert "acot from scratch** beats" not in text
+    assert "acot from scratch, LLM frozen** beats" not in text
     rows[3] = grid_row("acot", "base", 0.62, (0.02, -0.01, 0.05))
     write_json(grid, {"rows": rows, "seeds": [0], "configs": 150, "base_min": 100.0})
     assert "**No ACoT recipe beats the baseline**" in "\n".join(recipe_section([grid], 60.0, 49.0))
@@ -85,7 +86,8 @@ def test_the_report_says_which_recipe_wins_and_its_cost(tmp_path):
     assert "| acot | base | frozen | 62.0 [52.0, 72.0] | +2.0 [-1.0, +5.0] | 125 (base 100) |" in text
     assert "| acot | base | frozen | 75.0 [65.0, 85.0] | +15.0 [+5.0, +25.0] | 35 (base 10) |" in text
     assert (
-        "**acot from base** (finetune_base.json) beats the baseline" in text and "35 min per model, which fits" in text
+        "**acot from base, LLM frozen** (finetune_base.json) beats the baseline" in text
+        and "35 min per model, which fits" in text
     )
     assert "No ACoT recipe" not in text
     # A report that does not record its base's cost (base_min null) claims no cost for its base rows: it never

@@ -213,7 +213,8 @@ class QuickstartConfig:
     research: tuple[str, ...] = ("runs/research/finetune.json", "results/research/reports/finetune_scratch.json",
                                  "results/research/reports/finetune_base_seeds012.json",
                                  "results/research/reports/reference_base_vs_pi05_seeds012.json",
-                                 "results/research/reports/module_scratch.json")  # fmt: skip
+                                 "results/research/reports/module_scratch.json",
+                                 "results/research/reports/trainable_scratch.json")  # fmt: skip
     budget_min: float = 60.0  # the quickstart's wall-clock budget on 2 cores
 
 
@@ -294,8 +295,9 @@ def recipe_section(research: list[Path], budget_min: float, run_min: float) -> l
         else:
             price = (f"at {cost:.0f} min per model, which {'fits' if cost <= budget_min else 'does not fit'} the "
                      f"{budget_min:.0f}-minute budget")  # fmt: skip
-        lines.append(f"**{row['model']} from {row['init']}** ({path.name}) beats the baseline: paired difference "
-                     f"{diff} points, {price}.")  # fmt: skip
+        llm = "frozen" if row["frozen_llm"] else "trained"
+        lines.append(f"**{row['model']} from {row['init']}, LLM {llm}** ({path.name}) beats the baseline: paired "
+                     f"difference {diff} points, {price}.")  # fmt: skip
     return [*lines, ""]
 
 
