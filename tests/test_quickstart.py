@@ -72,7 +72,7 @@ def test_the_report_says_which_recipe_wins_and_its_cost(tmp_path):
         "**acot from base, LLM frozen** (finetune.json) beats the baseline" in text
         and "does not fit the 60-minute budget" in text
     )
-    assert "acot from scratch, LLM frozen** beats" not in text
+    assert "**acot from scratch" not in text  # under either LLM
     rows[3] = grid_row("acot", "base", 0.62, (0.02, -0.01, 0.05))
     write_json(grid, {"rows": rows, "seeds": [0], "configs": 150, "base_min": 100.0})
     assert "**No ACoT recipe beats the baseline**" in "\n".join(recipe_section([grid], 60.0, 49.0))

@@ -225,6 +225,11 @@ def pct_interval(stat: dict, signed: bool = False) -> str:
     return f"{100 * stat['mean']:{f}} [{100 * lo:{f}}, {100 * hi:{f}}]"
 
 
+def _llm(row: dict) -> str:
+    """A grid report row's LLM, as its tables name it: "frozen" or "trained"."""
+    return "frozen" if row["frozen_llm"] else "trained"
+
+
 def _recipe_table(numbers: dict) -> tuple[list[str], list[tuple[dict, float | None]]]:
     """The recipe section's table rows and its winners (row, cost per model in minutes) from the grid's numbers.
     A base row's cost adds the base's pretraining, the report's base_min; a report without it (its grid ran where
@@ -244,7 +249,7 @@ def _recipe_table(numbers: dict) -> tuple[list[str], list[tuple[dict, float | No
             cost = None if base_min is None else cost + float(base_min)
             shown = f"{shown} + base (not recorded)" if cost is None else f"{cost:.0f} (base {float(base_min):.0f})"
         versus = row.get("vs_baseline")
-        lines.append(f"| {row['model']} | {row['init']} | {'frozen' if row['frozen_llm'] else 'trained'} | "
+        lines.append(f"| {row['model']} | {row['init']} | {_llm(row)} | "
                      f"{pct_interval(row['overall'])} | {pct_interval(versus, signed=True) if versus else '-'} | "
                      f"{shown} |")  # fmt: skip
         if versus and versus["ci95"][0] > 0:
@@ -295,8 +300,7 @@ def recipe_section(research: list[Path], budget_min: float, run_min: float) -> l
         else:
             price = (f"at {cost:.0f} min per model, which {'fits' if cost <= budget_min else 'does not fit'} the "
                      f"{budget_min:.0f}-minute budget")  # fmt: skip
-        llm = "frozen" if row["frozen_llm"] else "trained"
-        lines.append(f"**{row['model']} from {row['init']}, LLM {llm}** ({path.name}) beats the baseline: paired "
+        lines.append(f"**{row['model']} from {row['init']}, LLM {_llm(row)}** ({path.name}) beats the baseline: paired "
                      f"difference {diff} points, {price}.")  # fmt: skip
     return [*lines, ""]
 
