@@ -90,6 +90,14 @@ def test_the_report_says_which_recipe_wins_and_its_cost(tmp_path):
         and "35 min per model, which fits" in text
     )
     assert "No ACoT recipe" not in text
+    # A training two reports share with the same numbers is named once, with both reports; the same model and
+    # start with other numbers (another report's cost or interval) keeps its own line.
+    write_json(tmp_path / "copy.json", {"rows": won, "seeds": [0, 1], "configs": 150, "base_min": 10.0})
+    write_json(grid, {"rows": won, "seeds": [0], "configs": 150, "base_min": 100.0})
+    text = "\n".join(recipe_section([grid, other, tmp_path / "copy.json"], 60.0, 49.0))
+    assert text.count("**acot from base, LLM frozen**") == 2
+    assert "**acot from base, LLM frozen** (finetune_base.json, copy.json) beats" in text
+    assert "**acot from base, LLM frozen** (finetune.json) beats the baseline" in text and "125 min per model" in text
     # A report that does not record its base's cost (base_min null) claims no cost for its base rows: it never
     # borrows another base's, and never says a win fits the budget.
     write_json(other, {"rows": won, "seeds": [0], "configs": 150, "base_min": None})

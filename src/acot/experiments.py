@@ -292,15 +292,20 @@ def recipe_section(research: list[Path], budget_min: float, run_min: float) -> l
     if not winners:
         lines.append("**No ACoT recipe beats the baseline** at the same start and recipe: every paired interval "
                      "includes zero or lies below it.")  # fmt: skip
+    # A training found in several reports with the same numbers (a row the module and the recipe grids share) is
+    # named once, with every report that shows it.
+    named: dict[tuple, list[str]] = {}
     for path, row, cost in winners:
-        diff = pct_interval(row["vs_baseline"], signed=True)
+        key = (row["model"], row["init"], _llm(row), pct_interval(row["vs_baseline"], signed=True), cost)
+        named.setdefault(key, []).append(path.name)
+    for (model, init, llm, diff, cost), names in named.items():
         if cost is None:
             price = ("at a cost this report cannot give: it does not record the base's pretraining (rerun its grid "
                      "with the base's budget.json beside the base)")  # fmt: skip
         else:
             price = (f"at {cost:.0f} min per model, which {'fits' if cost <= budget_min else 'does not fit'} the "
                      f"{budget_min:.0f}-minute budget")  # fmt: skip
-        lines.append(f"**{row['model']} from {row['init']}, LLM {_llm(row)}** ({path.name}) beats the baseline: paired "
+        lines.append(f"**{model} from {init}, LLM {llm}** ({', '.join(names)}) beats the baseline: paired "
                      f"difference {diff} points, {price}.")  # fmt: skip
     return [*lines, ""]
 
