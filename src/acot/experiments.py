@@ -213,6 +213,8 @@ class QuickstartConfig:
     research: tuple[str, ...] = ("runs/research/finetune.json", "results/research/reports/finetune_scratch.json",
                                  "results/research/reports/finetune_base_seeds012.json",
                                  "results/research/reports/reference_base_vs_pi05_seeds012.json",
+                                 "results/research/reports/reference_noise_base_vs_pi05_seeds012.json",
+                                 "results/research/reports/module_base.json",
                                  "results/research/reports/module_scratch.json",
                                  "results/research/reports/trainable_scratch.json")  # fmt: skip
     budget_min: float = 60.0  # the quickstart's wall-clock budget on 2 cores
