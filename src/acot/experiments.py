@@ -210,12 +210,12 @@ class QuickstartConfig:
     seed: int = 0
     # `acot grid`'s reports (NAME.json), for the report's recipe section: a grid run here, and the reports
     # committed with the project's records (rebuilt from them by README's commands); those not found are skipped.
+    # Only three-seed reports: a one-seed report would name wins (acot from scratch at seed 0) that three do not.
     research: tuple[str, ...] = ("runs/research/finetune.json", "results/research/reports/finetune_scratch.json",
                                  "results/research/reports/finetune_base_seeds012.json",
                                  "results/research/reports/reference_base_vs_pi05_seeds012.json",
                                  "results/research/reports/reference_noise_base_vs_pi05_seeds012.json",
                                  "results/research/reports/module_base.json",
-                                 "results/research/reports/module_base_trainable_seed0.json",
                                  "results/research/reports/module_scratch.json",
                                  "results/research/reports/trainable_scratch.json")  # fmt: skip
     budget_min: float = 60.0  # the quickstart's wall-clock budget on 2 cores
