@@ -274,7 +274,9 @@ def recipe_section(research: list[Path], budget_min: float, run_min: float) -> l
         return [*head[:-1], head[-1] + f" The other recipes (the pretrained base of `acot pretrain`, the official "
                 f"frozen-LLM fine-tuning, everything trainable) are compared by `acot grid finetune`; its reports "
                 f"({names}) were not found, so this report cannot say whether one of them wins.", ""]  # fmt: skip
-    lines, winners = head, []
+    # Each winner (model, start, LLM, paired difference, cost) and the reports that show it: a training found in
+    # several reports with the same numbers (a row the module and the recipe grids share) is named once.
+    lines, winners = head, {}
     for path in found:
         try:
             numbers = read_json(path)
@@ -290,18 +292,14 @@ def recipe_section(research: list[Path], budget_min: float, run_min: float) -> l
         lines += ["", f"The grid's report {path} (seeds {numbers.get('seeds', [])}, {numbers.get('configs')} "
                   "paired episode configurations) compares the recipes on the same data, steps and episodes:", "",
                   *table]  # fmt: skip
-        winners += [(path, row, cost) for row, cost in won]
+        for row, cost in won:
+            key = (row["model"], row["init"], _llm(row), pct_interval(row["vs_baseline"], signed=True), cost)
+            winners.setdefault(key, []).append(path.name)
     lines.append("")
     if not winners:
         lines.append("**No ACoT recipe beats the baseline** at the same start and recipe: every paired interval "
                      "includes zero or lies below it.")  # fmt: skip
-    # A training found in several reports with the same numbers (a row the module and the recipe grids share) is
-    # named once, with every report that shows it.
-    named: dict[tuple, list[str]] = {}
-    for path, row, cost in winners:
-        key = (row["model"], row["init"], _llm(row), pct_interval(row["vs_baseline"], signed=True), cost)
-        named.setdefault(key, []).append(path.name)
-    for (model, init, llm, diff, cost), names in named.items():
+    for (model, init, llm, diff, cost), names in winners.items():
         if cost is None:
             price = ("at a cost this report cannot give: it does not record the base's pretraining (rerun its grid "
                      "with the base's budget.json beside the base)")  # fmt: skip
