@@ -217,7 +217,8 @@ class QuickstartConfig:
                                  "results/research/reports/reference_noise_base_vs_pi05_seeds012.json",
                                  "results/research/reports/module_base.json",
                                  "results/research/reports/module_scratch.json",
-                                 "results/research/reports/module_scratch_trainable.json")  # fmt: skip
+                                 "results/research/reports/module_scratch_trainable.json",
+                                 "results/research/reports/module_base_trainable.json")  # fmt: skip
     budget_min: float = 60.0  # the quickstart's wall-clock budget on 2 cores
 
 
