@@ -9,7 +9,7 @@ are smooth patterns that move differently in every episode plus seeded noise, so
 
 Each loader then runs in a fresh process: a torch DataLoader with `--workers` workers, batches of `--batch` drawn
 uniformly at random (the same rows for every loader), `--warmup` batches untimed, then `--batches` timed ones.
-  acot-frames     acot.data.lerobot.LeRobotDataset: both cameras (uint8 "h w c"), state, action, task per row
+  acot-frames     acot.data.reader.LeRobotDataset: both cameras (uint8 "h w c"), state, action, task per row
   acot-train      acot.data.dataset.ACoTDataset as `acot train libero` builds it (resize-with-pad to 224 px,
                   augmentation, prompt tokens, normalized action chunks), its collate: what a training step gets
   lerobot         lerobot's LeRobotDataset(video_backend="pyav") from the side venv (~/.cache/acot/lerobot-venv,
@@ -91,7 +91,8 @@ def episode_frames(episode: int, n: int, size: int, rng: np.random.Generator) ->
 def build(cfg: Config) -> Path:
     """The dataset for `cfg`'s shape under cfg.cache: reused when complete (the writer moves a finished dataset
     into place only at the end), written otherwise."""
-    from acot.data.lerobot import LeRobotDataset, LeRobotWriter
+    from acot.data.reader import LeRobotDataset
+    from acot.data.writer import LeRobotWriter
 
     cache = Path(cfg.cache)
     root = cache / f"libero_like_{cfg.episodes}x{cfg.frames}_{cfg.size}px_seed{cfg.seed}"
@@ -186,7 +187,7 @@ class Frames:
     """The reader's raw frame fetch as a map-style dataset: both cameras, state, action, task of a row."""
 
     def __init__(self, root: str):
-        from acot.data.lerobot import LeRobotDataset
+        from acot.data.reader import LeRobotDataset
 
         self.ds = LeRobotDataset(root)
         self.state, self.action = self.ds.column(STATE), self.ds.column(ACTION)

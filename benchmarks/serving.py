@@ -49,7 +49,7 @@ def tiny_checkpoint(folder: Path) -> Path:
     """A tiny ACoT checkpoint: two 32 px cameras, a 4-value state, trained one step on a synthetic dataset."""
     from acot.cli import main
     from acot.data.dataset import DataConfig
-    from acot.data.lerobot import LeRobotWriter
+    from acot.data.writer import LeRobotWriter
     from acot.training.checkpoint import latest_checkpoint
     from acot.training.train import TrainConfig, train
 

@@ -26,7 +26,7 @@ CAM = "observation.images.cam"
 
 
 def write(root: Path, frames: int, size: int) -> None:
-    from acot.data.lerobot import LeRobotWriter
+    from acot.data.writer import LeRobotWriter
 
     features = {CAM: {"dtype": "video", "shape": [size, size, 3], "names": ["height", "width", "channels"]},
                 "action": {"dtype": "float32", "shape": [2], "names": None}}  # fmt: skip
@@ -63,7 +63,7 @@ def reset_peak() -> None:
 
 
 def measure(method: str, root: Path, reads: int, seed: int) -> dict:
-    from acot.data.lerobot import LeRobotDataset
+    from acot.data.reader import LeRobotDataset
 
     ds = LeRobotDataset(root)
     rows = np.random.default_rng(seed).integers(0, len(ds), reads + 1).tolist()

@@ -1,6 +1,7 @@
 import pytest
 
-from acot.data.lerobot import DatasetError, LeRobotDataset
+from acot.data.format import DatasetError
+from acot.data.reader import LeRobotDataset
 from acot.files import read_json
 from acot.policy import load_checkpoint_parts
 from acot.training.checkpoint import CheckpointError

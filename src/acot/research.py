@@ -107,7 +107,7 @@ def _metrics_rate(metrics: Path) -> float:
 def pretrain(cfg: PretrainConfig, progress: bool = True) -> dict:
     """Collect (resumable) -> train (resumable) -> OUT/train/step_N, the base checkpoint; OUT/budget.json holds
     the measured wall-clock of each stage (summed over the sessions that ran it) and the throughputs."""
-    from acot.data.lerobot import LeRobotDataset
+    from acot.data.reader import LeRobotDataset
     from acot.models import ACoTPolicy
     from acot.models.weights import load_pretrained
 

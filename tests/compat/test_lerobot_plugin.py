@@ -28,7 +28,7 @@ from lerobot.policies import make_policy, make_pre_post_processors  # noqa: E402
 from safetensors.torch import load_file, save_file  # noqa: E402
 
 import lerobot_policy_acot  # noqa: E402  (registers the policy type "acot")
-from acot.data.lerobot import LeRobotDataset as OurReader  # noqa: E402
+from acot.data.reader import LeRobotDataset as OurReader  # noqa: E402
 from acot.policy import CheckpointPolicy  # noqa: E402
 from acot.training.from_lerobot import import_lerobot_policy  # noqa: E402
 

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from acot.data.lerobot import LeRobotWriter
+from acot.data.writer import LeRobotWriter
 
 
 def write_dataset(

@@ -5,7 +5,9 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from acot.data.lerobot import DatasetError, LeRobotDataset, LeRobotWriter
+from acot.data.format import DatasetError
+from acot.data.reader import LeRobotDataset
+from acot.data.writer import LeRobotWriter
 from tests.data.helpers import write_dataset
 
 
@@ -99,7 +101,7 @@ def test_episode_rows_must_say_where_each_cameras_frames_are(tmp_path):
 
 
 def test_video_lengths_are_checked_against_the_episodes_at_open(tmp_path):
-    from acot.data.lerobot import encode_video
+    from acot.data.video import encode_video
 
     root = write_dataset(tmp_path / "ds", episodes=3, length=5)
     video = root / f"videos/{FRONT}/chunk-000/file-000.mp4"

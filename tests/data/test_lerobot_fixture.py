@@ -13,7 +13,9 @@ import pyarrow.parquet as pq
 import pytest
 from safetensors.numpy import load_file
 
-from acot.data.lerobot import INDEX_COLUMNS, LeRobotDataset, LeRobotWriter
+from acot.data.format import INDEX_COLUMNS
+from acot.data.reader import LeRobotDataset
+from acot.data.writer import LeRobotWriter
 
 FIXTURE = Path(__file__).resolve().parents[1] / "fixtures" / "lerobot_dataset_v3"
 sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "scripts"))

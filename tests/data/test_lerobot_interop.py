@@ -18,7 +18,8 @@ import numpy as np
 import pytest
 from safetensors.numpy import load_file
 
-from acot.data.lerobot import LeRobotDataset, LeRobotWriter
+from acot.data.reader import LeRobotDataset
+from acot.data.writer import LeRobotWriter
 
 pytestmark = pytest.mark.lerobot
 

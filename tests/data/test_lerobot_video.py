@@ -13,7 +13,8 @@ import numpy as np
 import pytest
 import torch
 
-from acot.data.lerobot import LeRobotDataset, LeRobotWriter
+from acot.data.reader import LeRobotDataset
+from acot.data.writer import LeRobotWriter
 
 CAM = "observation.images.cam"
 

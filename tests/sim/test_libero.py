@@ -131,7 +131,7 @@ def test_each_perturbation_changes_only_what_it_names(env):
 
 @libero
 def test_collect_writes_a_lerobot_dataset_the_trainer_reads(tmp_path):
-    from acot.data.lerobot import LeRobotDataset
+    from acot.data.reader import LeRobotDataset
     from acot.sim.collect import collect
 
     cfg = CollectConfig(out=str(tmp_path / "lib"), sim="libero", tasks=("libero_spatial/8",), episodes=1,

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from acot.data.lerobot import LeRobotDataset
+from acot.data.reader import LeRobotDataset
 from acot.sim import collect as collect_mod
 from acot.sim import metaworld as mw
 from acot.sim.collect import CollectConfig, collect

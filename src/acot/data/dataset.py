@@ -17,8 +17,8 @@ import numpy as np
 import torch
 
 from acot.config import ModelConfig
-from acot.data.lerobot import LeRobotDataset
 from acot.data.pipeline import InputTransform, pad_to
+from acot.data.reader import LeRobotDataset
 from acot.data.transforms import (
     REFERENCE_STATS_KEY,
     AugmentStyle,

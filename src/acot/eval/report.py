@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from acot.data.lerobot import encode_video
+from acot.data.video import encode_video
 
 ACTION_NAMES = ("dx", "dy", "dz", "gripper")
 

@@ -86,7 +86,7 @@ def _collect_one(job: tuple[CollectConfig, str, int, str]) -> tuple[str, int, bo
 
 
 def collect(cfg: CollectConfig, progress: bool = True) -> Path:
-    from acot.data.lerobot import LeRobotWriter
+    from acot.data.writer import LeRobotWriter
 
     out = Path(cfg.out)
     if out.exists():
