@@ -1,5 +1,8 @@
 """Meta-World adapter: headless rendering, scripted experts, collected datasets, perturbations."""
 
+import subprocess
+import sys
+
 import numpy as np
 import pytest
 
@@ -131,8 +134,6 @@ def test_perturbation_specs_are_checked():
 def test_renders_headless_without_mujoco_gl_set():
     """The conftest sets MUJOCO_GL; a user's shell does not. Any entry point into acot.sim must still render."""
     import os
-    import subprocess
-    import sys
 
     code = ("from acot.eval.rollout import EvalConfig, make_env\n"
             "env = make_env(EvalConfig(tasks=('reach-v3',), image_size=32), 'reach-v3')\n"
@@ -151,12 +152,23 @@ def test_layout_shift_never_makes_metaworld_resets_hang():
         out = mw.shift_layout(vec, low, high, 3, rng)
         assert np.linalg.norm(out[:2] - out[-3:-1]) >= min(before, 0.26) - 1e-12
     # The evaluation episodes that hung a robustness run before the guard, in a subprocess with a deadline.
-    import subprocess
-    import sys
-
     code = ("from acot.sim.metaworld import MetaWorldEnv\nfrom acot.sim.perturb import Perturbation\n"
             "for task in ('reach-v3', 'button-press-topdown-v3'):\n"
             "    env = MetaWorldEnv(task, 'eval', render=False, perturbation=Perturbation('layout', 2))\n"
             "    for e in range(10): env.reset(e)\nprint('done')")  # fmt: skip
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=DEADLINE_S)
     assert out.stdout.strip().endswith("done"), out.stderr[-2000:]
+
+
+def test_an_env_left_open_exits_without_egl_tracebacks():
+    """MuJoCo terminates its EGL display at exit; a renderer freed after that prints EGLError tracebacks."""
+    code = (
+        "from acot.sim import metaworld as mw\n"
+        "env = mw.MetaWorldEnv('reach-v3', 'train', image_size=32)\n"
+        "env.reset(0)\n"
+        "print('done')\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=DEADLINE_S)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "done"
+    assert "Exception ignored" not in out.stderr and "EGLError" not in out.stderr, out.stderr

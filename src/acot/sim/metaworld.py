@@ -11,6 +11,9 @@ software rendering (measured in ENVIRONMENT.md) and the images keep everything t
 
 from __future__ import annotations
 
+import atexit
+import weakref
+
 import mujoco
 import numpy as np
 
@@ -95,6 +98,29 @@ def _configs(task: str, seed: int) -> list:
     return metaworld.MT1(task, seed=seed).train_tasks
 
 
+_OPEN_RENDERERS: weakref.WeakSet[mujoco.Renderer] = weakref.WeakSet()
+_EXIT_HOOK = False
+
+
+def _close_open_renderers() -> None:
+    for renderer in list(_OPEN_RENDERERS):
+        renderer.close()
+
+
+def open_renderer(model: mujoco.MjModel, size: int) -> mujoco.Renderer:
+    """A renderer that is closed at interpreter exit if its env was not. MuJoCo's EGL backend terminates its display
+    in an atexit handler registered when the first context is made; atexit runs handlers last-registered first, so
+    closing here (registered after that) frees every context while the display still exists, instead of the
+    renderers' __del__ printing EGLError tracebacks after it is gone."""
+    global _EXIT_HOOK
+    renderer = mujoco.Renderer(model, size, size)
+    _OPEN_RENDERERS.add(renderer)
+    if not _EXIT_HOOK:
+        atexit.register(_close_open_renderers)
+        _EXIT_HOOK = True
+    return renderer
+
+
 class MetaWorldEnv:
     """One Meta-World task. reset(episode) picks configuration `episode % 50` of the split's benchmark seed."""
 
@@ -131,7 +157,7 @@ class MetaWorldEnv:
         model.vis.quality.offsamples = 0
         self.scene = SceneState(model)
         self._hand_init = np.array(self.env.hand_init_pos, dtype=np.float64)
-        self.renderer = mujoco.Renderer(model, image_size, image_size) if render else None
+        self.renderer = open_renderer(model, image_size) if render else None
         self.instruction = self.prompt = instructions(task)[0]
         self._obs = None
         self._episode = 0
