@@ -6,7 +6,9 @@ import json
 import av
 import pytest
 
-from acot.experiments import AblateConfig, Budget, QuickstartConfig, ablate, quickstart
+from acot.experiments.ablate import AblateConfig, ablate
+from acot.experiments.cells import Budget
+from acot.experiments.quickstart import QuickstartConfig, quickstart
 
 
 @pytest.fixture(scope="module")
@@ -55,7 +57,7 @@ def grid_row(model: str, init: str, overall: float, versus: tuple[float, float, 
 
 
 def test_the_report_says_which_recipe_wins_and_its_cost(tmp_path):
-    from acot.experiments import recipe_section
+    from acot.experiments.tables import recipe_section
     from acot.files import write_json
 
     grid = tmp_path / "finetune.json"

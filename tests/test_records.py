@@ -7,7 +7,7 @@ import pytest
 import torch
 from safetensors.torch import save_file
 
-from acot.records import (
+from acot.experiments.records import (
     RecordError,
     agreed_fingerprints,
     base_fingerprint,

@@ -1,4 +1,4 @@
-"""The issue-16 drivers, shortened: the pretrained base (collection of held-out-free tasks -> tiny pi05 -> a checkpoint
+"""The research drivers, shortened: the pretrained base (collection of held-out-free tasks -> tiny pi05 -> a checkpoint
 that initializes ACoT exactly as a real pi0.5 does) and the fine-tuning grid (cells, resumption, paired report)."""
 
 import dataclasses
@@ -12,22 +12,14 @@ import torch
 from safetensors.torch import load_file
 
 from acot.config import make_config
-from acot.experiments import Budget
+from acot.experiments.cells import Budget
+from acot.experiments.grid import GridConfig, grid_cell
+from acot.experiments.grid_run import grid
+from acot.experiments.pretrain import HELD_OUT, PretrainConfig, export_base, pretrain, pretrain_tasks, resolve_base
+from acot.experiments.records import RecordError, base_fingerprint
+from acot.experiments.tables import grid_tables
 from acot.models import ACoTPolicy
 from acot.models.weights import load_pretrained
-from acot.records import RecordError, base_fingerprint
-from acot.research import (
-    HELD_OUT,
-    GridConfig,
-    PretrainConfig,
-    export_base,
-    grid,
-    grid_cell,
-    grid_tables,
-    pretrain,
-    pretrain_tasks,
-    resolve_base,
-)
 from acot.sim import metaworld as mw
 from acot.training.checkpoint import training_seconds
 
@@ -333,7 +325,7 @@ def test_grid_command_line(tmp_path, capsys):
 
 
 def test_a_measured_noise_scale_reaches_the_noisy_truth_model_only():
-    from acot.experiments import tiny_preset
+    from acot.experiments.cells import tiny_preset
 
     measured = dataclasses.replace(tiny_preset((0.5, 0.25)), model="acot_ref_noise")
     assert measured.model_config().head_reference.noise_std == (0.5, 0.25)
@@ -346,12 +338,12 @@ def test_a_measured_noise_scale_reaches_the_noisy_truth_model_only():
 def test_an_interrupted_base_training_keeps_the_collection_budget(tmp_path, monkeypatch):
     """The collection's wall-clock is measured once (a resumed run finds the data): it must be on disk before
     training starts, or a training killed mid-way loses it for good."""
-    import acot.experiments
+    import acot.experiments.cells
 
     def interrupted(*args, **kwargs):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(acot.experiments, "train_cell", interrupted)
+    monkeypatch.setattr(acot.experiments.cells, "train_cell", interrupted)
     cfg = PretrainConfig(out=str(tmp_path), tasks=("handle-press-v3",), demos=1, steps=2, batch_size=4,
                          warmup_steps=1, workers=0)  # fmt: skip
     with pytest.raises(KeyboardInterrupt):

@@ -304,8 +304,8 @@ def quickstart(args: list[str]) -> None:
     """acot quickstart [--overrides]: the main job on the embedded default (Meta-World, 2 cores, no downloads):
     collect demonstrations, train tiny pi0.5 and tiny ACoT on the same data and budget, evaluate both, and
     write a report folder. Resumable: rerun the same command after an interruption."""
-    from acot.experiments import QuickstartConfig
-    from acot.experiments import quickstart as run_quickstart
+    from acot.experiments.quickstart import QuickstartConfig
+    from acot.experiments.quickstart import quickstart as run_quickstart
 
     run_quickstart(tyro.cli(QuickstartConfig, args=args, prog="acot quickstart"))
 
@@ -313,8 +313,8 @@ def quickstart(args: list[str]) -> None:
 def ablate(args: list[str]) -> None:
     """acot ablate [--tables modules iar reference matched robustness] [--seeds 0 1 2] [--budget.steps N]: the
     paper's ablation tables on Meta-World with means and 95% CIs over seeds. Resumable cell by cell."""
-    from acot.experiments import AblateConfig
-    from acot.experiments import ablate as run_ablate
+    from acot.experiments.ablate import AblateConfig
+    from acot.experiments.ablate import ablate as run_ablate
 
     run_ablate(tyro.cli(AblateConfig, args=args, prog="acot ablate"))
 
@@ -324,8 +324,8 @@ def pretrain(args: list[str]) -> None:
     evaluation set (MT10 and the quickstart's tasks held out), then tiny pi05 trained on them -> OUT/train/step_N,
     an ordinary checkpoint for --init-from (ACoT: EAR and head from its action expert, IAR/AGP fresh).
     Resumable; OUT/budget.json records the measured collection and training wall-clock."""
-    from acot.research import PretrainConfig
-    from acot.research import pretrain as run_pretrain
+    from acot.experiments.pretrain import PretrainConfig
+    from acot.experiments.pretrain import pretrain as run_pretrain
 
     run_pretrain(tyro.cli(PretrainConfig, args=args, prog="acot pretrain"))
 
@@ -336,8 +336,8 @@ def grid(args: list[str]) -> None:
     configurations (50 per task); success with bootstrap intervals and paired differences against the baseline;
     `reference` compares the head reference options with held-out action errors; `robustness` adds the
     seven-dimension table for the best baseline and the best ACoT. Resumable cell by cell; --plan lists them."""
-    from acot.research import GRIDS
-    from acot.research import grid as run_grid
+    from acot.experiments.grid import GRIDS
+    from acot.experiments.grid_run import grid as run_grid
 
     configs = {name: (f"grid {name!r}", cfg) for name, cfg in GRIDS.items()}
     run_grid(tyro.extras.overridable_config_cli(configs, args=args, prog="acot grid"))
