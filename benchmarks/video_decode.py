@@ -1,4 +1,4 @@
-"""One frame from a long dataset video: the reader before issue 13 (decode the whole mp4, keep it) against seeking.
+"""One frame from a long dataset video: decoding the whole mp4 and keeping it against seeking.
 
     python benchmarks/video_decode.py [--frames 3000 --size 224 --runs 3 --reads 200]
 
@@ -6,7 +6,7 @@ Writes one camera of `--frames` frames at `--size` px with the dataset writer (L
 2-frame GOPs, CRF 30; one mp4, episodes of 300 frames back to back), then measures each reader in fresh processes
 (so peak memory is its own): the time to the first frame of a random row (opening the dataset not included), the
 median time of `--reads` further random rows, and the peak resident memory (VmHWM, reset just before) above the
-process's memory before the first frame. Medians over `--runs` processes; the ratio is old / new.
+process's memory before the first frame. Medians over `--runs` processes; the ratio is whole file / seek.
 """
 
 from __future__ import annotations
@@ -42,8 +42,8 @@ def write(root: Path, frames: int, size: int) -> None:
         writer.finalize()
 
 
-def old_decode(path: Path) -> np.ndarray:
-    """The reader before issue 13: every frame of the file as uint8 "n h w c" (it cached 16 such files)."""
+def whole_file_decode(path: Path) -> np.ndarray:
+    """Whole-file decoding: every frame of the file as uint8 "n h w c", kept for later reads."""
     import av
 
     with av.open(str(path)) as container:
@@ -71,10 +71,10 @@ def measure(method: str, root: Path, reads: int, seed: int) -> dict:
     cache: dict = {}
 
     def frame(row: int) -> np.ndarray:
-        if method == "new":
+        if method == "seek":
             return ds.image(CAM, row)
         if "all" not in cache:
-            cache["all"] = old_decode(path)
+            cache["all"] = whole_file_decode(path)
         return cache["all"][row]  # one file, episodes back to back: the row is the frame
 
     before = memory_mb("VmRSS")
@@ -112,22 +112,22 @@ def main() -> None:
         print(f"{args.frames} frames at {args.size} px: {mp4.stat().st_size / 1e6:.1f} MB mp4, written in "
               f"{time.perf_counter() - start:.1f} s\n")  # fmt: skip
         results = {}
-        for method in ("old", "new"):
+        for method in ("whole_file", "seek"):
             runs = []
             for seed in range(args.runs + 1):  # the first process warms the file cache and is not counted
                 cmd = [sys.executable, __file__, "--worker", method, "--root", str(root), "--reads", str(args.reads),
                        "--seed", str(seed)]  # fmt: skip
                 runs.append(json.loads(subprocess.run(cmd, check=True, capture_output=True, text=True).stdout))
             results[method] = {k: statistics.median(r[k] for r in runs[1:]) for k in ("first_s", "read_ms", "peak_mb")}
-    old, new = results["old"], results["new"]
+    whole, seek = results["whole_file"], results["seek"]
     print("| reader | first frame | further random frames (median) | peak memory above start |")
     print("|---|---|---|---|")
-    print(f"| old: decode the whole file | {old['first_s']:.2f} s | {old['read_ms']:.3f} ms (cached) | "
-          f"{old['peak_mb']:.0f} MB |")  # fmt: skip
-    print(f"| new: seek + decode forward | {1e3 * new['first_s']:.1f} ms | {new['read_ms']:.2f} ms | "
-          f"{new['peak_mb']:.1f} MB |")  # fmt: skip
-    print(f"| ratio old / new | {old['first_s'] / new['first_s']:.0f}x | - | "
-          f"{old['peak_mb'] / max(new['peak_mb'], 0.1):.0f}x |")  # fmt: skip
+    print(f"| decode the whole file | {whole['first_s']:.2f} s | {whole['read_ms']:.3f} ms (cached) | "
+          f"{whole['peak_mb']:.0f} MB |")  # fmt: skip
+    print(f"| seek + decode forward | {1e3 * seek['first_s']:.1f} ms | {seek['read_ms']:.2f} ms | "
+          f"{seek['peak_mb']:.1f} MB |")  # fmt: skip
+    print(f"| ratio whole file / seek | {whole['first_s'] / seek['first_s']:.0f}x | - | "
+          f"{whole['peak_mb'] / max(seek['peak_mb'], 0.1):.0f}x |")  # fmt: skip
 
 
 if __name__ == "__main__":
