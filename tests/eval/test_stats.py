@@ -2,9 +2,9 @@
 
 import numpy as np
 import pytest
-from scipy.stats import binomtest
+from scipy.stats import binomtest, t, ttest_rel
 
-from acot.eval.stats import mcnemar_exact, paired_bootstrap
+from acot.eval.stats import holm, mcnemar_exact, paired_bootstrap, paired_over_seeds, student_t_two_sided_p
 
 
 def test_identical_and_opposite_outcomes_have_degenerate_intervals():
@@ -74,3 +74,27 @@ def test_mcnemar_exact_matches_scipy_binomtest(a_only, b_only):
     assert got["p"] == pytest.approx(expected, rel=1e-12)
     with pytest.raises(ValueError, match="same shape"):
         mcnemar_exact(a, b[:-1])
+
+
+@pytest.mark.parametrize("df", [1, 2, 3, 4, 7, 12])
+def test_student_t_p_matches_scipy(df):
+    for stat in (0.0, 0.4, 1.0, 2.2, 4.303, 12.0, -3.0):
+        assert student_t_two_sided_p(stat, df) == pytest.approx(2 * t.sf(abs(stat), df), abs=1e-12)
+
+
+def test_paired_over_seeds_is_scipys_paired_t_test():
+    a, b = [0.52, 0.61, 0.47], [0.44, 0.45, 0.49]
+    got, ref = paired_over_seeds(a, b), ttest_rel(a, b)
+    assert got["p"] == pytest.approx(ref.pvalue, rel=1e-12)
+    assert got["mean"] == pytest.approx(np.mean(np.subtract(a, b)))
+    half = t.ppf(0.975, 2) * np.std(np.subtract(a, b), ddof=1) / np.sqrt(3)
+    assert got["ci95"] == pytest.approx([got["mean"] - half, got["mean"] + half], abs=1e-3)
+    assert paired_over_seeds([0.5], [0.4])["p"] is None
+    with pytest.raises(ValueError, match="paired seeds"):
+        paired_over_seeds([0.5, 0.6], [0.4])
+
+
+def test_holm_adjusts_by_rank_and_keeps_order():
+    # sorted p 0.01, 0.03, 0.04 of m = 3: 3 x 0.01, max(0.03, 2 x 0.03), max(0.06, 1 x 0.04)
+    assert holm([0.04, None, 0.01, 0.03]) == pytest.approx([0.06, None, 0.03, 0.06])
+    assert holm([0.5, 0.9]) == [1.0, 1.0]

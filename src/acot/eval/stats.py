@@ -124,3 +124,56 @@ def mcnemar_exact(a, b) -> dict:
     n, k = a_only + b_only, min(a_only, b_only)
     tail = sum(math.comb(n, i) for i in range(k + 1)) / 2**n  # exact integers, one correctly rounded division
     return {"a_only": a_only, "b_only": b_only, "p": min(1.0, 2 * tail)}
+
+
+def student_t_two_sided_p(t: float, df: int) -> float:
+    """P(|T| >= |t|) for Student's t with integer DF, by the closed forms of Abramowitz & Stegun 26.7.3-4."""
+    if df < 1:
+        raise ValueError(f"degrees of freedom must be >= 1, got {df}")
+    if not math.isfinite(t):
+        return 0.0 if not math.isnan(t) else float("nan")
+    theta = math.atan(abs(t) / math.sqrt(df))
+    c2, s = math.cos(theta) ** 2, math.sin(theta)
+    if df % 2:  # odd: 2/pi (theta + sin cos (1 + 2/3 cos^2 + 2*4/(3*5) cos^4 + ...)), df - 3 terms after 1
+        series, term = (1.0, 1.0) if df > 1 else (0.0, 0.0)
+        for k in range(1, (df - 1) // 2):
+            term *= c2 * (2 * k) / (2 * k + 1)
+            series += term
+        inside = 2 / math.pi * (theta + s * math.cos(theta) * series)
+    else:  # even: sin (1 + 1/2 cos^2 + 1*3/(2*4) cos^4 + ...), df / 2 terms
+        series, term = 1.0, 1.0
+        for k in range(1, df // 2):
+            term *= c2 * (2 * k - 1) / (2 * k)
+            series += term
+        inside = s * series
+    return min(1.0, max(0.0, 1.0 - inside))
+
+
+def paired_over_seeds(a: list[float], b: list[float]) -> dict:
+    """Seed-level paired comparison of two rows (one rate per training seed, paired by seed): the mean of the
+    per-seed differences a - b with its Student-t 95% interval and the paired t-test's two-sided p (df = seeds - 1;
+    p is None with one seed). The seed is the unit here, so a seed's luck is not counted as evidence."""
+    if len(a) != len(b) or not a:
+        raise ValueError(f"paired seeds: {len(a)} and {len(b)} rates")
+    d = np.asarray(a, dtype=np.float64) - np.asarray(b, dtype=np.float64)
+    mean, lo, hi = mean_interval(d.tolist())
+    p = None
+    if len(d) > 1:
+        sd = float(d.std(ddof=1))
+        p = (
+            (1.0 if mean == 0 else 0.0)
+            if sd == 0
+            else student_t_two_sided_p(mean / (sd / math.sqrt(len(d))), len(d) - 1)
+        )
+    return {"mean": mean, "ci95": [lo, hi], "p": p, "seeds": len(d), "per_seed": d.tolist()}
+
+
+def holm(pvalues: list[float | None]) -> list[float | None]:
+    """Holm-Bonferroni adjusted p-values (same order; None stays None and does not count): a comparison is
+    significant at level alpha across the family when its adjusted p <= alpha."""
+    valid = sorted((p, i) for i, p in enumerate(pvalues) if p is not None)
+    m, out, running = len(valid), list(pvalues), 0.0
+    for rank, (p, i) in enumerate(valid):
+        running = max(running, min(1.0, (m - rank) * p))
+        out[i] = running
+    return out
