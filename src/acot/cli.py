@@ -300,6 +300,21 @@ def load_report(model: str, source: tyro.conf.Positional[str], size: Literal["pa
     print(load_pretrained(ACoTPolicy(make_config(model, size)), source, strict=False).summary())
 
 
+def docs(check: bool = False) -> None:
+    """Rebuild the generated blocks of the docs (results tables) from the committed records; --check only says
+    which pages are stale and exits 1 if any is."""
+    from acot.experiments.docs import stale_pages, write_pages
+
+    if check:
+        stale = stale_pages()
+        if stale:
+            raise SystemExit(f"stale generated docs: {', '.join(stale)} (run `acot docs`)")
+        print("generated docs are up to date")
+        return
+    changed = write_pages()
+    print(f"rewrote {', '.join(changed)}" if changed else "generated docs are up to date")
+
+
 def quickstart(args: list[str]) -> None:
     """acot quickstart [--overrides]: the main job on the embedded default (Meta-World, 2 cores, no downloads):
     collect demonstrations, train tiny pi0.5 and tiny ACoT on the same data and budget, evaluate both, and
@@ -356,6 +371,7 @@ COMMANDS: dict[str, Callable[..., None]] = {
     "export": export,
     "import": import_,
     "load-report": load_report,
+    "docs": docs,
 }
 RAW: dict[str, Callable[[list[str]], None]] = {"train": train, "quickstart": quickstart, "ablate": ablate,
                                                "pretrain": pretrain, "grid": grid}  # fmt: skip

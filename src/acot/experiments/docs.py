@@ -1,0 +1,127 @@
+"""The generated parts of the docs: blocks between markers, rebuilt from the committed records by `acot docs`.
+
+A block starts with a line `<!-- generated: NAME (acot docs) -->` and ends with `<!-- end generated -->`; what lies
+between is NAME's output and nothing else, so a number in a page cannot drift from its record. `acot docs --check`
+(and the test suite) fails when a page differs from what its records give.
+"""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+from acot.eval.stats import holm, mean_interval, paired_over_seeds
+from acot.experiments.records import RecordError, read_record, record_path
+
+ROOT = Path(__file__).resolve().parents[3]
+RECORDS = Path("results/research")
+GLANCE_MODELS = ("pi05", "acot_ear", "acot_iar", "acot")  # the baseline first
+GLANCE_SEEDS = (0, 1, 2)
+# What may differ between the records of one comparison: what the cells are.
+_CELL_FIELDS = {"model", "init", "seed", "freeze_llm", "base"}
+
+
+def _cell_rates(records: Path, model: str, init: str, frozen: bool) -> tuple[list[float], dict]:
+    """Per-seed overall success of one row -> (rates, the key of its first record)."""
+    rates, key = [], None
+    for seed in GLANCE_SEEDS:
+        folder = f"{model}-{init}-{'llm_frozen' if frozen else 'llm_trained'}_seed{seed}"
+        record = read_record(record_path(records, folder))
+        if record is None:
+            raise RecordError(f"{record_path(records, folder)}: missing; the results table needs every seed's record")
+        rates.append(float(np.mean([bool(s) for _, _, s in record["outcomes"]])))
+        key = key or record["key"]
+    return rates, key
+
+
+def glance(root: Path = ROOT) -> str:
+    """The results at a glance: the paper's module rows against pi0.5 on the quickstart data, from scratch and
+    from the committed base, with both recipes (LLM frozen as the official code, or everything trainable); seed
+    level: each seed's success over its 150 episodes, paired by seed, Holm-adjusted across the table's rows."""
+    records = root / RECORDS
+    rows, keys = [], []
+    for init in ("scratch", "base"):
+        base_rates, key = _cell_rates(records, "pi05", init, False)
+        rows.append(("pi05", init, "trained", base_rates, None))
+        keys.append(key)
+        for frozen in (True, False):
+            for model in GLANCE_MODELS[1:]:
+                rates, key = _cell_rates(records, model, init, frozen)
+                rows.append(
+                    (model, init, "frozen" if frozen else "trained", rates, paired_over_seeds(rates, base_rates))
+                )
+                keys.append(key)
+    common = {k: v for k, v in keys[0].items() if k not in _CELL_FIELDS}
+    for key in keys[1:]:
+        other = {k: v for k, v in key.items() if k not in _CELL_FIELDS}
+        if other != common:
+            differ = sorted(k for k in set(other) | set(common) if other.get(k) != common.get(k))
+            raise RecordError(f"the results table compares records made under other settings ({differ})")
+    adjusted = holm([r[4]["p"] if r[4] else None for r in rows])
+    episodes = common["episodes"]
+    lines = [
+        f"Success (%) on {', '.join(episodes['tasks'])}, {episodes['episodes']} evaluation episodes per task, "
+        f"{common['budget']['steps']} training steps, seeds {list(GLANCE_SEEDS)}: mean over seeds with a Student-t "
+        "95% interval; the difference to pi0.5 is paired by seed (t-test over seeds, p Holm-adjusted across the "
+        f"{sum(r[4] is not None for r in rows)} comparisons). Records: `results/research/`.",
+        "",
+        "| model | start | LLM | success [95% CI] | vs pi05, paired over seeds [95% CI] | p | Holm p |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for (model, init, llm, rates, versus), p_holm in zip(rows, adjusted, strict=True):
+        m, lo, hi = mean_interval(rates)
+        cells = [model, init, llm, f"{100 * m:.1f} [{100 * lo:.1f}, {100 * hi:.1f}]"]
+        if versus is None:
+            cells += ["-", "-", "-"]
+        else:
+            lo, hi = versus["ci95"]
+            cells += [f"{100 * versus['mean']:+.1f} [{100 * lo:+.1f}, {100 * hi:+.1f}]", f"{versus['p']:.2g}",
+                      f"{p_holm:.2g}"]  # fmt: skip
+        lines.append("| " + " | ".join(cells) + " |")
+    named = [(f"{model} ({init}, LLM {llm})", versus["p"], p_holm) for (model, init, llm, _, versus), p_holm
+             in zip(rows, adjusted, strict=True) if versus is not None]  # fmt: skip
+    after = [name for name, _, p_holm in named if p_holm < 0.05]
+    before = [name for name, p, _ in named if p < 0.05]
+    lines += ["", f"p < 0.05 after Holm's adjustment: {', '.join(after) or 'none'}; before it: "
+              f"{', '.join(before) or 'none'}."]  # fmt: skip
+    return "\n".join(lines)
+
+
+GENERATORS: dict[str, Callable[[Path], str]] = {"glance": glance}
+PAGES = ("README.md",)  # the pages that hold generated blocks
+_BLOCK = re.compile(r"(<!-- generated: (\w+) \(acot docs\) -->\n)(.*?)(<!-- end generated -->)", re.DOTALL)
+
+
+def render(text: str, root: Path = ROOT) -> str:
+    """TEXT with every generated block rebuilt; an unknown block name is an error."""
+
+    def fill(match: re.Match) -> str:
+        name = match.group(2)
+        if name not in GENERATORS:
+            raise ValueError(f"unknown generated block {name!r}; known: {', '.join(GENERATORS)}")
+        return f"{match.group(1)}{GENERATORS[name](root)}\n{match.group(4)}"
+
+    return _BLOCK.sub(fill, text)
+
+
+def stale_pages(root: Path = ROOT) -> list[str]:
+    """The pages whose generated blocks differ from what the records give."""
+    return [page for page in PAGES if render((root / page).read_text(), root) != (root / page).read_text()]
+
+
+def write_pages(root: Path = ROOT) -> list[str]:
+    """Rebuild every page's generated blocks -> the pages that changed (each written whole, then renamed)."""
+    changed = []
+    for page in PAGES:
+        path = root / page
+        text = path.read_text()
+        new = render(text, root)
+        if new != text:
+            tmp = path.with_name(path.name + ".tmp")
+            tmp.write_text(new)
+            tmp.replace(path)
+            changed.append(page)
+    return changed
