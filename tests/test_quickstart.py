@@ -48,11 +48,13 @@ def test_quickstart_writes_every_artifact(short_run):
     assert "## Which recipe wins" in report and "were not found" in report  # no grid was run for this one
 
 
-def grid_row(model: str, init: str, overall: float, versus: tuple[float, float, float] | None) -> dict:
+def grid_row(model: str, init: str, overall: float, versus: tuple[float, float, float] | None, p=0.01) -> dict:
+    """A report row; VERSUS (mean, low, high) is both the pooled and the seed-level difference, P the seed-level p."""
     row = {"model": model, "init": init, "recipe": "official", "frozen_llm": model != "pi05", "train_min": 20.0,
            "eval_min": 5.0, "overall": {"mean": overall, "ci95": [overall - 0.1, overall + 0.1]}}  # fmt: skip
     if versus:
         row["vs_baseline"] = {"mean": versus[0], "ci95": list(versus[1:])}
+        row["vs_baseline_seeds"] = {"mean": versus[0], "ci95": list(versus[1:]), "p": p, "seeds": 3}
     return row
 
 
@@ -61,52 +63,82 @@ def test_the_report_says_which_recipe_wins_and_its_cost(tmp_path):
     from acot.files import write_json
 
     grid = tmp_path / "finetune.json"
-    rows = [grid_row("pi05", "scratch", 0.5, None), grid_row("acot", "scratch", 0.52, (0.02, -0.05, 0.09)),
-            grid_row("pi05", "base", 0.6, None), grid_row("acot", "base", 0.75, (0.15, 0.05, 0.25))]  # fmt: skip
-    write_json(grid, {"rows": [*rows, grid_row("pi05", "base", 0.6, None)], "seeds": [0], "configs": 150,
+    rows = [grid_row("pi05", "scratch", 0.5, None), grid_row("acot", "scratch", 0.52, (0.02, -0.05, 0.09), p=0.4),
+            grid_row("pi05", "base", 0.6, None),
+            grid_row("acot", "base", 0.75, (0.15, 0.05, 0.25), p=0.01)]  # fmt: skip
+    write_json(grid, {"rows": [*rows, grid_row("pi05", "base", 0.6, None)], "seeds": [0, 1, 2], "configs": 150,
                       "base_min": 100.0})  # fmt: skip
     text = "\n".join(recipe_section([grid], 60.0, 49.0))
     assert text.count("| pi05 | base |") == 1  # pi0.5's one training under both recipes is listed once
-    assert "| acot | base | frozen | 75.0 [65.0, 85.0] | +15.0 [+5.0, +25.0] | 125 (base 100) |" in text
-    assert "| acot | scratch | frozen | 52.0 [42.0, 62.0] | +2.0 [-5.0, +9.0] | 25 |" in text
-    # Only the paired interval above zero wins; its cost counts the base's pretraining.
     assert (
-        "**acot from base, LLM frozen** (finetune.json) beats the baseline" in text
-        and "does not fit the 60-minute budget" in text
+        "| acot | base | frozen | 75.0 [65.0, 85.0] | +15.0 [+5.0, +25.0] | +15.0 [+5.0, +25.0], p 0.01 | "
+        "125 (base 100) |" in text
     )
+    assert "| acot | scratch | frozen | 52.0 [42.0, 62.0] | +2.0 [-5.0, +9.0] | +2.0 [-5.0, +9.0], p 0.4 | 25 |" in text
+    # Holm over the section's 2 comparisons: 2 x 0.01 = 0.02 wins; its cost counts the base's pretraining.
+    assert "Verdict over the 2 seed-level comparisons above, Holm-adjusted:" in text
+    assert (
+        "**acot from base, LLM frozen** (finetune.json) beats the baseline: paired over seeds +15.0 [+5.0, +25.0] "
+        "points (Holm-adjusted p 0.02)" in text
+    )
+    assert "does not fit the 60-minute budget" in text
     assert "**acot from scratch" not in text  # under either LLM
-    rows[3] = grid_row("acot", "base", 0.62, (0.02, -0.01, 0.05))
-    write_json(grid, {"rows": rows, "seeds": [0], "configs": 150, "base_min": 100.0})
+    # A p that wins alone loses once the family grows: 0.03 x 2 = 0.06.
+    rows[3] = grid_row("acot", "base", 0.75, (0.15, 0.05, 0.25), p=0.03)
+    write_json(grid, {"rows": rows, "seeds": [0, 1, 2], "configs": 150, "base_min": 100.0})
+    assert "**No ACoT recipe beats the baseline**" in "\n".join(recipe_section([grid], 60.0, 49.0))
+    # A positive pooled interval alone is no win: the seed-level p decides (a lucky seed is not evidence).
+    rows[3] = grid_row("acot", "base", 0.75, (0.15, 0.05, 0.25), p=0.2)
+    write_json(grid, {"rows": rows, "seeds": [0, 1, 2], "configs": 150, "base_min": 100.0})
     assert "**No ACoT recipe beats the baseline**" in "\n".join(recipe_section([grid], 60.0, 49.0))
     # Several reports (a grid run here, the committed ones): each is listed with its own rows and its own base
-    # cost (base_min), reports not found are skipped, and a win in any one is named.
+    # cost (base_min), reports not found are skipped, and a win in any one is named; the family is all of them.
     other = tmp_path / "finetune_base.json"
-    won = [grid_row("pi05", "base", 0.6, None), grid_row("acot", "base", 0.75, (0.15, 0.05, 0.25))]
-    write_json(other, {"rows": won, "seeds": [0, 1], "configs": 150, "base_min": 10.0})
+    won = [grid_row("pi05", "base", 0.6, None), grid_row("acot", "base", 0.8, (0.2, 0.1, 0.3), p=0.001)]
+    write_json(other, {"rows": won, "seeds": [0, 1, 2], "configs": 150, "base_min": 10.0})
     text = "\n".join(recipe_section([tmp_path / "absent.json", grid, other], 60.0, 49.0))
-    assert f"report {grid} (seeds [0]" in text and f"report {other} (seeds [0, 1]" in text and "absent" not in text
-    assert "| acot | base | frozen | 62.0 [52.0, 72.0] | +2.0 [-1.0, +5.0] | 125 (base 100) |" in text
-    assert "| acot | base | frozen | 75.0 [65.0, 85.0] | +15.0 [+5.0, +25.0] | 35 (base 10) |" in text
+    assert f"report {grid} (seeds [0, 1, 2]" in text and f"report {other} (seeds [0, 1, 2]" in text
+    assert "absent" not in text and "Verdict over the 3 seed-level comparisons" in text
+    assert (
+        "| acot | base | frozen | 80.0 [70.0, 90.0] | +20.0 [+10.0, +30.0] | +20.0 [+10.0, +30.0], p 0.001 | "
+        "35 (base 10) |" in text
+    )
     assert (
         "**acot from base, LLM frozen** (finetune_base.json) beats the baseline" in text
-        and "35 min per model, which fits" in text
+        and "(Holm-adjusted p 0.003)" in text
     )
-    assert "No ACoT recipe" not in text
-    # A training two reports share with the same numbers is named once, with both reports; the same model and
-    # start with other numbers (another report's cost or interval) keeps its own line.
-    write_json(tmp_path / "copy.json", {"rows": won, "seeds": [0, 1], "configs": 150, "base_min": 10.0})
-    write_json(grid, {"rows": won, "seeds": [0], "configs": 150, "base_min": 100.0})
-    text = "\n".join(recipe_section([grid, other, tmp_path / "copy.json"], 60.0, 49.0))
-    assert text.count("**acot from base, LLM frozen**") == 2
-    assert "**acot from base, LLM frozen** (finetune_base.json, copy.json) beats" in text
-    assert "**acot from base, LLM frozen** (finetune.json) beats the baseline" in text and "125 min per model" in text
+    assert "35 min per model, which fits" in text and "No ACoT recipe" not in text
+    # A training two reports share with the same numbers is one comparison, named with both reports.
+    write_json(tmp_path / "copy.json", {"rows": won, "seeds": [0, 1, 2], "configs": 150, "base_min": 10.0})
+    text = "\n".join(recipe_section([other, tmp_path / "copy.json"], 60.0, 49.0))
+    assert "Verdict over the 1 seed-level comparisons" in text
+    assert (
+        "**acot from base, LLM frozen** (finetune_base.json, copy.json) beats" in text
+        and "(Holm-adjusted p 0.001)" in text
+    )
+    # A one-seed report has no seed-level p: it is listed and never declares a win.
+    one = tmp_path / "one_seed.json"
+    write_json(one, {"rows": [won[0], grid_row("acot", "base", 0.8, (0.2, 0.1, 0.3), p=None)], "seeds": [0],
+                     "configs": 150, "base_min": 10.0})  # fmt: skip
+    text = "\n".join(recipe_section([one], 60.0, 49.0))
+    assert "+20.0 [+10.0, +30.0], p - |" in text and "**No ACoT recipe beats the baseline**" in text
     # A report that does not record its base's cost (base_min null) claims no cost for its base rows: it never
     # borrows another base's, and never says a win fits the budget.
-    write_json(other, {"rows": won, "seeds": [0], "configs": 150, "base_min": None})
+    write_json(other, {"rows": won, "seeds": [0, 1, 2], "configs": 150, "base_min": None})
     text = "\n".join(recipe_section([other], 60.0, 49.0))
-    assert "| acot | base | frozen | 75.0 [65.0, 85.0] | +15.0 [+5.0, +25.0] | 25 + base (not recorded) |" in text
-    assert "beats the baseline: paired difference +15.0 [+5.0, +25.0] points, at a cost this report cannot give" in text
+    assert "| 25 + base (not recorded) |" in text
+    assert (
+        "beats the baseline: paired over seeds +20.0 [+10.0, +30.0] points (Holm-adjusted p 0.001), at a cost "
+        "this report cannot give" in text
+    )
     assert "min per model" not in text
+    # A report an older `acot grid` wrote (no seed-level statistics) is named and left out.
+    old = dict(won[1])
+    old.pop("vs_baseline_seeds")
+    write_json(other, {"rows": [won[0], old], "seeds": [0, 1, 2], "configs": 150, "base_min": 10.0})
+    with pytest.warns(UserWarning, match="no seed-level statistics"):
+        text = "\n".join(recipe_section([other], 60.0, 49.0))
+    assert "rebuild it from its records" in text and "| acot |" not in text
     none = "\n".join(recipe_section([tmp_path / "absent.json"], 60.0, 49.0))
     assert f"its reports ({tmp_path / 'absent.json'}) were not found" in none
     # Unreadable numbers leave the section out with the reason; the report still comes and the file is untouched.

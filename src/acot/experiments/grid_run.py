@@ -255,7 +255,9 @@ def grid(cfg: GridConfig, progress: bool = True) -> dict:
               f"(fingerprint {base_fp or '-'}); {budget.eval_episodes} evaluation episodes per task (the same "
               f"configurations of the evaluation split for every model, paired by seed and configuration). "
               f"Intervals: 95% two-way bootstrap over seeds and configurations (configurations resampled within "
-              f"their task, {cfg.resamples} replicates); McNemar's p pools the pairs of all seeds. Each cell's "
+              f"their task, {cfg.resamples} replicates); McNemar's p pools the pairs of all seeds, so it counts a "
+              f"seed's luck as evidence; the seed-level columns pair each seed's overall success (paired t over "
+              f"seeds, Holm-adjusted across the table's comparisons) and are the ones to read. Each cell's "
               f"numbers are in its record, {cells.records_dir}/CELL.json.\n\n")  # fmt: skip
     # A base row's cost includes the base's pretraining (the quickstart's recipe section reads it from here).
     numbers["base_min"] = base_minutes(Path(cfg.base)) if base_fp else None

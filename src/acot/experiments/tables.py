@@ -11,7 +11,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from acot.eval.stats import mcnemar_exact, mean_interval, paired_bootstrap
+from acot.eval.stats import holm, mcnemar_exact, mean_interval, paired_bootstrap, paired_over_seeds
 from acot.experiments.grid import frozen_llm, grid_cell
 from acot.files import read_json
 
@@ -31,13 +31,20 @@ def row_llm(row: dict) -> str:
     return "frozen" if row["frozen_llm"] else "trained"
 
 
+def seeds_interval(stat: dict) -> str:
+    """A seed-level paired difference (`paired_over_seeds`) in points with its p: "+1.0 [-2.0, +4.0], p 0.31"."""
+    p = stat.get("p")
+    return f"{pct_interval(stat, signed=True)}, p {'-' if p is None else f'{p:.2g}'}"
+
+
 def _recipe_table(numbers: dict) -> tuple[list[str], list[tuple[dict, float | None]]]:
-    """The recipe section's table rows and its winners (row, cost per model in minutes) from the grid's numbers.
-    A base row's cost adds the base's pretraining, the report's base_min; a report without it (its grid ran where
-    the base's budget.json was not) leaves that cost unknown (None) rather than borrowing another base's."""
-    lines = ["| model | start | LLM | overall (%) [95% CI] | vs baseline, paired [95% CI] | cost per model (min) |",
-             "|---|---|---|---|---|---|"]  # fmt: skip
-    winners, seen = [], set()
+    """The recipe section's table rows and its candidate winners (row, cost per model in minutes) from the grid's
+    numbers: the rows with a seed-level difference to the baseline. A base row's cost adds the base's pretraining,
+    the report's base_min; a report without it (its grid ran where the base's budget.json was not) leaves that cost
+    unknown (None) rather than borrowing another base's."""
+    lines = ["| model | start | LLM | overall (%) [95% CI] | vs baseline, paired [95% CI] | vs baseline over seeds "
+             "[95% CI], p | cost per model (min) |", "|---|---|---|---|---|---|---|"]  # fmt: skip
+    candidates, seen = [], set()
     base_min = numbers.get("base_min")
     for row in numbers["rows"]:
         same = (row["model"], row["init"], row["frozen_llm"])
@@ -50,19 +57,25 @@ def _recipe_table(numbers: dict) -> tuple[list[str], list[tuple[dict, float | No
             cost = None if base_min is None else cost + float(base_min)
             shown = f"{shown} + base (not recorded)" if cost is None else f"{cost:.0f} (base {float(base_min):.0f})"
         versus = row.get("vs_baseline")
-        lines.append(f"| {row['model']} | {row['init']} | {row_llm(row)} | "
-                     f"{pct_interval(row['overall'])} | {pct_interval(versus, signed=True) if versus else '-'} | "
-                     f"{shown} |")  # fmt: skip
-        if versus and versus["ci95"][0] > 0:
-            winners.append((row, cost))
-    return lines, winners
+        if versus and "vs_baseline_seeds" not in row:
+            raise ValueError(f"row {row['model']} ({row['init']}) has no seed-level statistics: the report was "
+                             "written by an older `acot grid`; rebuild it from its records")  # fmt: skip
+        seeds = row.get("vs_baseline_seeds")
+        lines.append(f"| {row['model']} | {row['init']} | {row_llm(row)} | {pct_interval(row['overall'])} | "
+                     f"{pct_interval(versus, signed=True) if versus else '-'} | "
+                     f"{seeds_interval(seeds) if seeds else '-'} | {shown} |")  # fmt: skip
+        if seeds and seeds.get("p") is not None:
+            candidates.append((row, cost))
+    return lines, candidates
 
 
 def recipe_section(research: list[Path], budget_min: float, run_min: float) -> list[str]:
     """The report's answer to "which recipe wins, and at what cost": every row of each of `acot grid`'s reports
-    found in RESEARCH, with its paired difference to the baseline and its wall-clock (a base row adds the
-    base's measured pretraining, the report's base_min), and the verdict over all of them; without any, where to
-    get them. An unreadable report is named and left out; the files stay as they are."""
+    found in RESEARCH, with its paired differences to the baseline (per episode, and over seeds) and its wall-clock
+    (a base row adds the base's measured pretraining, the report's base_min), and the verdict over all of them: a
+    row wins when its seed-level paired difference is above zero with a Holm-adjusted p below 0.05 across every
+    comparison the section makes (the seed is the unit: a lucky seed is not evidence). Without any report, where
+    to get them. An unreadable report is named and left out; the files stay as they are."""
     head = ["## Which recipe wins", "",
             f"This run trains both models from scratch: that recipe fits the quickstart's {budget_min:.0f}-minute "
             f"budget on 2 cores (this run: {run_min:.0f} min)."]  # fmt: skip
@@ -72,13 +85,13 @@ def recipe_section(research: list[Path], budget_min: float, run_min: float) -> l
         return [*head[:-1], head[-1] + f" The other recipes (the pretrained base of `acot pretrain`, the official "
                 f"frozen-LLM fine-tuning, everything trainable) are compared by `acot grid finetune`; its reports "
                 f"({names}) were not found, so this report cannot say whether one of them wins.", ""]  # fmt: skip
-    # Each winner (model, start, LLM, paired difference, cost) and the reports that show it: a training found in
-    # several reports with the same numbers (a row the module and the recipe grids share) is named once.
-    lines, winners = head, {}
+    # Each comparison (model, start, LLM, seed-level difference, cost) and the reports that show it: a training
+    # found in several reports with the same numbers (a row the module and the recipe grids share) counts once.
+    lines, compared = head, {}
     for path in found:
         try:
             numbers = read_json(path)
-            table, won = _recipe_table(numbers)
+            table, candidates = _recipe_table(numbers)
         except (ValueError, KeyError, TypeError, IndexError) as exc:  # the report still comes
             reason = (
                 str(exc) if type(exc) is ValueError else f"a missing or malformed field ({type(exc).__name__}: {exc})"
@@ -90,22 +103,28 @@ def recipe_section(research: list[Path], budget_min: float, run_min: float) -> l
         lines += ["", f"The grid's report {path} (seeds {numbers.get('seeds', [])}, {numbers.get('configs')} "
                   "paired episode configurations) compares the recipes on the same data, steps and episodes:", "",
                   *table]  # fmt: skip
-        for row, cost in won:
-            key = (row["model"], row["init"], row_llm(row), pct_interval(row["vs_baseline"], signed=True), cost)
-            winners.setdefault(key, []).append(path.name)
-    lines.append("")
+        for row, cost in candidates:
+            seeds = row["vs_baseline_seeds"]
+            key = (row["model"], row["init"], row_llm(row), pct_interval(seeds, signed=True), seeds["p"], cost)
+            compared.setdefault(key, []).append(path.name)
+    keys = list(compared)
+    adjusted = holm([key[4] for key in keys])
+    winners = [(key, p) for key, p in zip(keys, adjusted, strict=True) if p < 0.05 and key[3].startswith("+")
+               and not key[3].startswith("+0.0 ")]  # fmt: skip
+    lines += ["", f"Verdict over the {len(keys)} seed-level comparisons above, Holm-adjusted:"]
     if not winners:
-        lines.append("**No ACoT recipe beats the baseline** at the same start and recipe: every paired interval "
-                     "includes zero or lies below it.")  # fmt: skip
-    for (model, init, llm, diff, cost), names in winners.items():
+        lines.append("**No ACoT recipe beats the baseline** at the same start and recipe: no seed-level paired "
+                     "difference is above zero with an adjusted p below 0.05.")  # fmt: skip
+    for (model, init, llm, diff, _, cost), p in winners:
         if cost is None:
             price = ("at a cost this report cannot give: it does not record the base's pretraining (rerun its grid "
                      "with the base's budget.json beside the base)")  # fmt: skip
         else:
             price = (f"at {cost:.0f} min per model, which {'fits' if cost <= budget_min else 'does not fit'} the "
                      f"{budget_min:.0f}-minute budget")  # fmt: skip
-        lines.append(f"**{model} from {init}, LLM {llm}** ({', '.join(names)}) beats the baseline: paired "
-                     f"difference {diff} points, {price}.")  # fmt: skip
+        names = compared[(model, init, llm, diff, _, cost)]
+        lines.append(f"**{model} from {init}, LLM {llm}** ({', '.join(names)}) beats the baseline: paired over "
+                     f"seeds {diff} points (Holm-adjusted p {p:.2g}), {price}.")  # fmt: skip
     return [*lines, ""]
 
 
@@ -142,6 +161,10 @@ def seed_table(rows: dict[str, list[dict]], tasks: tuple[str, ...]) -> str:
 def _matrix(results: list[dict], configs: list[tuple[str, int]]) -> np.ndarray:
     """Per-seed results -> "s n" outcomes in the order of CONFIGS."""
     return np.array([[float(r["outcomes"][c]) for c in configs] for r in results])
+
+
+def _p(p: float | None) -> str:
+    return "-" if p is None else f"{p:.3g}"
 
 
 def pct(x: float) -> str:
@@ -194,31 +217,47 @@ def grid_tables(cfg: GridConfig, results: dict[tuple[str, str, str], list[dict]]
     mats = {row: _matrix(runs, configs) for row, runs in results.items()}
     numbers: dict = {"rows": [], "configs": len(configs), "seeds": list(cfg.seeds)}
     head = ["model", "start", "LLM", *cfg.tasks, "overall [95% CI]", f"vs {cfg.baseline} [95% CI]",
-            "only this / only baseline", "McNemar p", "train / eval (min)"]  # fmt: skip
+            "only this / only baseline", "McNemar p", f"vs {cfg.baseline} over seeds [95% CI]", "p (seeds)",
+            "Holm p (seeds)", "train / eval (min)"]  # fmt: skip
     text = [f"## {cfg.name}: success (%) over seeds {list(cfg.seeds)} and {len(configs)} episode configurations", "",
             "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]  # fmt: skip
     trainings: dict[str, tuple[str, str, str]] = {}  # the cell's name says what was trained: its first row lists it
     for row in mats:
         trainings.setdefault(grid_cell(cfg, *row, cfg.seeds[0]).name, row)
     listed = set(trainings.values())
+    drafts = []
     for (model, init, recipe), m in mats.items():
         runs = results[(model, init, recipe)]
         per_task = [float(m[:, [t == task for t in tasks_of]].mean()) for task in cfg.tasks]
         row = {"model": model, "init": init, "recipe": recipe, "frozen_llm": frozen_llm(model, recipe),
                "per_task": dict(zip(cfg.tasks, per_task, strict=True)), "overall": paired_bootstrap(m, **boot),
-               "train_min": _mean_timing(runs, "train_s"), "eval_min": _mean_timing(runs, "eval_s")}  # fmt: skip
+               "per_seed": m.mean(axis=1).tolist(), "train_min": _mean_timing(runs, "train_s"),
+               "eval_min": _mean_timing(runs, "eval_s")}  # fmt: skip
         cells = [model, init, llm_label(model, recipe), *map(pct, per_task), pct_interval(row["overall"])]
         baseline = mats.get((cfg.baseline, init, recipe))
         if model != cfg.baseline and baseline is not None:
             row["vs_baseline"], row["mcnemar"] = paired_bootstrap(m, baseline, **boot), mcnemar_exact(m, baseline)
+            row["vs_baseline_seeds"] = paired_over_seeds(m.mean(axis=1).tolist(), baseline.mean(axis=1).tolist())
             mc = row["mcnemar"]
             diff = pct_interval(row["vs_baseline"], signed=True)
             cells += [diff, f"{mc['a_only']} / {mc['b_only']}", f"{mc['p']:.3g}"]
         else:
             cells += ["-", "-", "-"]
-        cells.append(f"{row['train_min']:.1f} / {row['eval_min']:.1f}")
         numbers["rows"].append(row)
-        if (model, init, recipe) in listed:
+        drafts.append(((model, init, recipe), cells, row))
+    # Holm across this report's seed-level comparisons against the baseline (one per listed training).
+    family = [(i, d[2]["vs_baseline_seeds"]["p"]) for i, d in enumerate(drafts) if d[0] in listed
+              and "vs_baseline_seeds" in d[2]]  # fmt: skip
+    for (i, _), adjusted in zip(family, holm([p for _, p in family]), strict=True):
+        drafts[i][2]["vs_baseline_seeds"]["p_holm"] = adjusted
+    for key, cells, row in drafts:
+        seeds = row.get("vs_baseline_seeds")
+        if seeds is None:
+            cells += ["-", "-", "-"]
+        else:
+            cells += [pct_interval(seeds, signed=True), _p(seeds["p"]), _p(seeds.get("p_holm"))]
+        cells.append(f"{row['train_min']:.1f} / {row['eval_min']:.1f}")
+        if key in listed:
             text.append("| " + " | ".join(cells) + " |")
     text.append("")
     pairs = [((model, "base", recipe), (model, "scratch", recipe)) for model, init, recipe in mats
