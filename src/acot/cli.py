@@ -136,8 +136,8 @@ def collect(
     """Scripted-expert demonstrations as a LeRobot v3 dataset (resumable). Meta-World default: the quickstart
     subset reach / drawer-close / button-press-topdown (--tasks takes MT10 names); --sim libero: the
     libero_spatial pick-and-place tasks the scripted expert solves (needs the [libero] extra).
-    Default OUT: data/SIM; default image size: 112 (Meta-World), 224 (LIBERO). --split eval records the
-    evaluation starts instead (held-out frames for `acot action-errors`; never train on them)."""
+    Default OUT: data/SIM; default image size: 112 (Meta-World), 224 (LIBERO). --split heldout records
+    configurations that evaluation never uses (held-out frames for `acot action-errors`; never train on them)."""
     from acot.sim.collect import CollectConfig
     from acot.sim.collect import collect as run_collect
 

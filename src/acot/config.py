@@ -388,9 +388,10 @@ def _acot_ear_5steps(s: SizeName) -> ModelConfig:
 
 
 # Beyond the paper: head references other than teacher forcing. The noise scale is the RMS error per
-# action dim of the quickstart's from-scratch acot EAR on held-out Meta-World frames (z-score units; `acot
-# action-errors runs/quickstart/acot_seed0/train/step_002000 --root HELDOUT`, HELDOUT = `acot collect --split eval
-# --episodes 10`, 256 frames); re-measure for another EAR, embodiment or normalization.
+# action dim of the quickstart's from-scratch acot EAR on Meta-World frames it was not trained on (z-score units;
+# `acot action-errors runs/quickstart/acot_seed0/train/step_002000 --root FRAMES`, 256 frames). FRAMES were
+# `acot collect --split eval --episodes 10`: the evaluation split's configurations, so this scale is not
+# independent of evaluation; re-measure on `--split heldout`, and for another EAR, embodiment or normalization.
 METAWORLD_EAR_RMS = (1.09, 0.51, 0.48, 0.09)  # measured with the 96-token tiny prompt
 
 

@@ -50,6 +50,7 @@ def test_corner_camera_is_turned_upright(env):
 def test_splits_use_different_configurations():
     train = mw.MetaWorldEnv("reach-v3", "train", render=False)
     test = mw.MetaWorldEnv("reach-v3", "eval", render=False)
+    heldout = mw.MetaWorldEnv("reach-v3", "heldout", render=False)
 
     def layouts(env):
         out = []
@@ -58,9 +59,13 @@ def test_splits_use_different_configurations():
             out.append(np.asarray(env.env._last_rand_vec).copy())
         return np.stack(out)
 
-    a, b = layouts(train), layouts(test)
-    assert len(np.unique(a.round(4), axis=0)) == 50  # 50 distinct goal positions per split
-    assert np.abs(a[:, None] - b[None]).max(-1).min() > 1e-4  # no evaluation goal equals a training goal
+    a, b, c = layouts(train), layouts(test), layouts(heldout)
+    for x in (a, b, c):
+        assert len(np.unique(x.round(4), axis=0)) == 50  # 50 distinct goal positions per split
+    for x, y in ((a, b), (a, c), (b, c)):  # no split shares a configuration with another
+        assert np.abs(x[:, None] - y[None]).max(-1).min() > 1e-4
+    with pytest.raises(ValueError, match="choose one of train, eval, heldout"):
+        mw.MetaWorldEnv("reach-v3", "test", render=False)
 
 
 @pytest.mark.parametrize("task", mw.DEFAULT_TASKS)

@@ -34,7 +34,7 @@ class GridConfig:
     tasks: tuple[str, ...] = mw.DEFAULT_TASKS  # fine-tuning and evaluation tasks
     demos: int = 25  # fine-tuning demonstrations per task (when OUT/data is collected here)
     budget: Budget = Budget(eval_episodes=50, videos=0)  # 50 episodes per task: configurations 0-49 of the split
-    heldout: str = ""  # a `collect --split eval` dataset for the action-error columns
+    heldout: str = ""  # a `collect --split heldout` dataset for the action-error columns
     heldout_demos: int = 0  # without --heldout: > 0 collects OUT/heldout with that many demos per task
     heldout_frames: int = 256  # frames of the held-out data per action-error measurement
     records: str = ""  # one JSON record per cell, read instead of rerunning it; "" = OUT/records

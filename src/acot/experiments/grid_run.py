@@ -151,8 +151,9 @@ class GridCells:
         from acot.sim.collect import CollectConfig, collect
 
         if not self.cfg.heldout and not (self.heldout_dir / "meta" / "info.json").is_file():
-            collect(CollectConfig(out=str(self.heldout_dir), tasks=self.cfg.tasks, episodes=self.cfg.heldout_demos,
-                                  workers=self.cfg.budget.workers, split="eval"), progress=self.progress)  # fmt: skip
+            cfg = CollectConfig(out=str(self.heldout_dir), tasks=self.cfg.tasks, episodes=self.cfg.heldout_demos,
+                                workers=self.cfg.budget.workers, split="heldout")  # fmt: skip
+            collect(cfg, progress=self.progress)
         return self.heldout_dir, self.fingerprint(self.heldout_dir)
 
     def cell(self, row: tuple[str, str, str], seed: int) -> Cell:

@@ -33,13 +33,13 @@ class CollectConfig:
     workers: int = 2  # 0 = in this process
     max_attempts: int = 3  # give up on a task after episodes x max_attempts attempts
     sim: str = "metaworld"
-    split: str = "train"  # "eval": demonstrations from the evaluation starts (held-out data for analysis only)
+    split: str = "train"  # "heldout": configurations evaluation never uses (action errors); "eval": its own starts
 
     def __post_init__(self) -> None:
         if self.episodes <= 0 or self.workers < 0 or self.max_attempts <= 0:
             raise ValueError("episodes and max_attempts must be positive, workers >= 0")
-        if self.split not in ("train", "eval"):
-            raise ValueError(f"split {self.split!r}: choose 'train' or 'eval'")
+        if self.split not in ("train", "eval", "heldout"):
+            raise ValueError(f"split {self.split!r}: choose 'train', 'eval' or 'heldout'")
         resolved = registry.resolve(self.sim, self.tasks, self.cameras, self.image_size, collecting=True)
         for name, value in zip(("tasks", "cameras", "image_size"), resolved, strict=True):
             object.__setattr__(self, name, value)

@@ -3,7 +3,8 @@
 A frame has a flipped corner camera and the gripper camera (uint8 "h w 3"), the 4-dim proprio state (hand xyz,
 gripper opening) and the instruction; actions are Meta-World's 4-dim (hand delta xyz, gripper) in [-1, 1].
 Each task has 50 fixed configurations (object and goal positions) per benchmark seed: demonstrations use the
-configurations of seed 0, evaluation those of seed 1, so evaluation episodes are unseen configurations.
+configurations of seed 0, evaluation those of seed 1, so evaluation episodes are unseen configurations, and
+the held-out split those of seed 2, for measurements on dataset frames that must not touch evaluation.
 
 Rendering goes through one `mujoco.Renderer` with shadows, multisampling and reflections off: 5-10x faster in
 software rendering (measured in ENVIRONMENT.md) and the images keep everything the policy needs.
@@ -53,7 +54,9 @@ _POLICY_NAMES = {"peg-insert-side-v3": "SawyerPegInsertionSideV3Policy"}
 CAMERAS = ("corner2", "gripperPOV")
 FLIPPED = ("corner", "corner2", "corner3", "corner4")  # these render upside down: rotated by 180 degrees
 BACKGROUND = ["basic_floor", "table_wood", "table_col", "wall_metal"]
-TRAIN_SEED, EVAL_SEED = 0, 1
+# Benchmark seeds of the splits: demonstrations, evaluation, and held-out configurations that evaluation never
+# uses (for what is measured on dataset frames: action errors, noise scales).
+SPLIT_SEEDS = {"train": 0, "eval": 1, "heldout": 2}
 FPS = 80  # frame_skip 5 x timestep 2.5 ms
 
 
@@ -141,12 +144,12 @@ class MetaWorldEnv:
 
         if task not in ALL_V3_ENVIRONMENTS:
             raise ValueError(f"unknown Meta-World task {task!r}; MT10 is {', '.join(MT10)}")
-        if split not in ("train", "eval"):
-            raise ValueError(f"split {split!r}: choose 'train' or 'eval'")
+        if split not in SPLIT_SEEDS:
+            raise ValueError(f"split {split!r}: choose one of {', '.join(SPLIT_SEEDS)}")
         self.task, self.cameras, self.size, self.render_images = task, tuple(cameras), image_size, render
         self.perturbation = perturbation
         self.env = ALL_V3_ENVIRONMENTS[task]()
-        self.configs = _configs(task, TRAIN_SEED if split == "train" else EVAL_SEED)
+        self.configs = _configs(task, SPLIT_SEEDS[split])
         self.max_steps = max_steps or self.env.max_path_length
         self.expert = expert_for(task)
         model = self.env.model
