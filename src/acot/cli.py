@@ -79,11 +79,11 @@ def bench_memory(
 
 
 def stats(
-    root: str,
+    root: str | tuple[str, ...],
     model: str = "acot",
     size: Literal["paper", "tiny"] = "tiny",
-    state_key: str = "observation.state",
-    action_key: str = "action",
+    state_key: str | tuple[str, ...] = "observation.state",
+    action_key: str | tuple[str, ...] = "action",
     delta_mask: tuple[bool, ...] = (),
     norm_mode: Literal["mean_std", "quantile"] | None = None,
     pad_steps: Literal["repeat", "mask"] = "repeat",
@@ -95,6 +95,10 @@ def stats(
     Written to OUTPUT, by default <root>/meta/acot_norm_stats.json; `acot train` reads them from there and
     normalizes in its own --data.norm-mode (default: z-score for ACoT models as the official code, quantiles for
     pi0.5). PAD_STEPS must match training's --data.pad-steps.
+
+    --root A B ...: the statistics of the datasets' frames together (a mixture, for `acot train --data.root A B
+    --norm-stats OUTPUT`; OUTPUT is then required). --state-key / --action-key take one name for all or one per
+    dataset, as training's --data.state-key / --data.action-key; the file is keyed by the first dataset's names.
     """
     from pathlib import Path
 
@@ -103,8 +107,9 @@ def stats(
 
     data = DataConfig(root=root, state_key=state_key, action_key=action_key, delta_mask=delta_mask,
                       norm_mode=norm_mode, pad_steps=pad_steps)  # fmt: skip
+    path = Path(output) if output else default_stats_path(data.root)
     normalizer = compute_stats(data, make_config(model, size))
-    path = Path(output) if output else default_stats_path(root)
+    path.parent.mkdir(parents=True, exist_ok=True)
     normalizer.save(path)
     print(f"wrote {path} ({', '.join(normalizer.stats)})")
 

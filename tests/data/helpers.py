@@ -41,3 +41,35 @@ def write_dataset(
             task=f"reach goal {e % 2}",
         )
     return writer.finalize()
+
+
+def write_keyed_dataset(
+    root: Path,
+    lengths: tuple[int, ...] = (6, 9),
+    cameras: tuple[str, ...] = ("observation.images.front", "observation.images.wrist"),
+    state_key: str = "observation.state",
+    action_key: str = "action",
+    dims: tuple[int, int] = (4, 4),
+    task: str = "pick",
+    seed: int = 0,
+) -> tuple[Path, dict[str, np.ndarray]]:
+    """A small image (PNG) dataset under the given feature names -> (root, the float32 arrays written: "state",
+    "action" of all frames in order, "lengths"). Camera i is filled with the value 40 * (i + 1). The reader needs an
+    "action" column: under another ACTION_KEY, "action" holds zeros of the same size."""
+    rng = np.random.default_rng(seed)
+    features = {cam: {"dtype": "image", "shape": [16, 16, 3], "names": ["height", "width", "c"]} for cam in cameras}
+    features[state_key] = {"dtype": "float32", "shape": [dims[0]], "names": None}
+    features[action_key] = {"dtype": "float32", "shape": [dims[1]], "names": None}
+    features["action"] = features[action_key]
+    writer = LeRobotWriter(root, fps=10, features=features, video=False)
+    states, actions = [], []
+    for n in lengths:
+        state = (rng.normal(size=(n, dims[0])) * (1 + seed) + seed).astype(np.float32)
+        action = (rng.normal(size=(n, dims[1])) * 2 - seed).astype(np.float32)
+        images = {cam: np.full((n, 16, 16, 3), 40 * (i + 1), dtype=np.uint8) for i, cam in enumerate(cameras)}
+        frames = {**images, state_key: state, "action": np.zeros_like(action), action_key: action}
+        writer.add_episode(frames, task=task)
+        states.append(state)
+        actions.append(action)
+    writer.finalize()
+    return root, {"state": np.concatenate(states), "action": np.concatenate(actions), "lengths": np.array(lengths)}

@@ -10,6 +10,7 @@ The reference is normalized with its own statistics (REFERENCE_STATS_KEY), as th
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -35,12 +36,34 @@ from acot.types import ActionTargets, Observation
 
 
 @dataclass(frozen=True)
+class Source:
+    """One dataset of the training data under its own feature names (DataConfig.sources)."""
+
+    root: str
+    cameras: dict[str, str]  # model camera name -> this dataset's camera key; empty = its cameras in order
+    state_key: str
+    action_key: str
+
+
+@dataclass(frozen=True)
 class DataConfig:
-    root: str = ""
-    # model camera name -> dataset feature key; an empty dict maps the dataset's cameras in order.
+    # A LeRobot dataset, or several to train on their mixture (`--data.root A B`): their frames are concatenated,
+    # each frame prompted with its own dataset's task, and one set of statistics covers all of them (`acot stats
+    # --root A B --output FILE`, then `--norm-stats FILE`: a mixture has no default statistics file).
+    root: str | tuple[str, ...] = ""
+    # Sampling probability per dataset (any scale, normalized to sum 1; 0 leaves a dataset out of the batches):
+    # each sample draws a dataset by weight, then a frame of it uniformly. () = proportional to the frame
+    # counts, i.e. frames drawn uniformly from the concatenation (the official MultiLeRobotDataset, shuffled).
+    weights: tuple[float, ...] = ()
+    # Model camera name -> dataset feature key; an empty dict maps the dataset's cameras in order. An entry
+    # "I:MODEL_CAMERA" applies to dataset I only (0-based, in --data.root order) and overrides a shared entry of
+    # that camera, e.g. `--data.cameras base_0_rgb observation.images.top 1:base_0_rgb observation.images.high`.
     cameras: dict[str, str] = field(default_factory=dict)
-    state_key: str = "observation.state"  # dataset feature of the robot state
-    action_key: str = "action"  # dataset feature of the actions
+    # Dataset features of the robot state and the actions: one name for every dataset, or one per dataset
+    # (`--data.state-key observation.state state`). Statistics, frames and checkpoints use the first dataset's
+    # names, so a policy trained on a mixture expects the first dataset's keys at inference.
+    state_key: str | tuple[str, ...] = "observation.state"
+    action_key: str | tuple[str, ...] = "action"
     # True for the action dims that become deltas relative to the state (grippers stay absolute); () = absolute.
     delta_mask: tuple[bool, ...] = ()
     # None = as the official code for the model: z-score for ACoT models (the official data configs set
@@ -55,33 +78,100 @@ class DataConfig:
     prompt_style: PromptStyle = "openpi"  # openpi's PaligemmaTokenizer cleaning (case kept) and token layout
 
     def __post_init__(self) -> None:
+        # Configs read back from JSON hold lists; one name in a tuple is that name (so a one-dataset config is
+        # the same object, and saves the same JSON, however it was written).
+        for name in ("root", "state_key", "action_key"):
+            value = getattr(self, name)
+            if isinstance(value, list | tuple):
+                value = tuple(str(v) for v in value)
+                object.__setattr__(self, name, value[0] if len(value) == 1 else value or "")
+        for name in ("weights", "delta_mask"):
+            object.__setattr__(self, name, tuple(getattr(self, name)))
         check_choice("DataConfig.pad_steps", self.pad_steps, ("repeat", "mask"))
         check_choice("DataConfig.augment_style", self.augment_style, ("openpi", "legacy"))
         check_choice("DataConfig.prompt_style", self.prompt_style, ("openpi", "legacy"))
+        self.sources()  # the per-dataset settings must fit the roots
+        check_weights(self.weights, self.roots)
+
+    @property
+    def roots(self) -> tuple[str, ...]:
+        return (self.root,) if isinstance(self.root, str) else self.root
+
+    def sources(self) -> list[Source]:
+        """Each dataset with its own camera map and state / action keys."""
+        roots = self.roots
+        states = _per_dataset("state_key", self.state_key, roots)
+        actions = _per_dataset("action_key", self.action_key, roots)
+        cameras = _camera_maps(self.cameras, roots)
+        return [Source(*args) for args in zip(roots, cameras, states, actions, strict=True)]
 
 
-def _camera_map(cfg: DataConfig, model: ModelConfig, ds: LeRobotDataset) -> dict[str, str]:
+def _per_dataset(name: str, value: str | tuple[str, ...], roots: tuple[str, ...]) -> tuple[str, ...]:
+    if isinstance(value, str):
+        return (value,) * len(roots)
+    if len(value) != len(roots):
+        raise ValueError(f"DataConfig.{name} names {len(value)} keys {list(value)} for {len(roots)} datasets "
+                         f"{list(roots)}: give one for all, or one per --data.root")  # fmt: skip
+    return value
+
+
+def _camera_maps(cameras: dict[str, str], roots: tuple[str, ...]) -> list[dict[str, str]]:
+    """The shared entries, then each dataset's "I:MODEL_CAMERA" entries over them."""
+    maps = [{k: v for k, v in cameras.items() if not re.match(r"^\d+:", k)} for _ in roots]
+    for key, value in cameras.items():
+        found = re.match(r"^(\d+):(.+)$", key)
+        if not found:
+            continue
+        index = int(found.group(1))
+        if index >= len(roots):
+            raise ValueError(f"DataConfig.cameras entry {key!r}: dataset {index} does not exist; --data.root gives "
+                             f"{len(roots)} datasets (0-based) {list(roots)}")  # fmt: skip
+        maps[index][found.group(2)] = value
+    return maps
+
+
+def check_weights(weights: tuple[float, ...], roots: tuple[str, ...]) -> None:
+    if not weights:
+        return
+    if len(weights) != len(roots):
+        raise ValueError(f"DataConfig.weights has {len(weights)} entries {list(weights)} for {len(roots)} "
+                         f"datasets {list(roots)}: give one per --data.root, or none (proportional to frame "
+                         "counts)")  # fmt: skip
+    w = np.asarray(weights, dtype=np.float64)
+    if not np.isfinite(w).all() or (w < 0).any():
+        raise ValueError(f"DataConfig.weights must be finite and >= 0, got {list(weights)}")
+    if w.sum() == 0:
+        raise ValueError(f"DataConfig.weights are all zero ({list(weights)}): no dataset would be sampled")
+
+
+def _camera_map(cameras: dict[str, str], model: ModelConfig, ds: LeRobotDataset) -> dict[str, str]:
     """Model camera name -> dataset camera key (the per-embodiment repacking of the cameras)."""
-    if cfg.cameras:
-        mapping = dict(cfg.cameras)
+    if cameras:
+        mapping = dict(cameras)
     else:
         # Cameras the dataset lacks are fed as masked-out black images (as openpi does for LIBERO).
         n = min(len(ds.camera_keys), len(model.image_keys))
         mapping = dict(zip(model.image_keys[:n], ds.camera_keys[:n], strict=True))
     unknown = {k: v for k, v in mapping.items() if v not in ds.camera_keys}
     if unknown:
-        raise KeyError(f"camera map {unknown} names features the dataset lacks; dataset cameras: {ds.camera_keys}")
+        raise KeyError(f"{ds.root}: camera map {unknown} names features the dataset lacks; dataset cameras: "
+                       f"{ds.camera_keys}")  # fmt: skip
     bad = sorted(set(mapping) - set(model.image_keys))
     if bad:
         raise KeyError(f"camera map names model cameras {bad}; the model's cameras are {list(model.image_keys)}")
     return mapping
 
 
+def _json_keys(keys: str | tuple[str, ...]) -> str | list[str]:
+    return keys if isinstance(keys, str) else list(keys)
+
+
 def stats_meta(cfg: DataConfig, model: ModelConfig) -> dict:
-    """What the statistics depend on; training refuses statistics computed with different settings."""
-    return {
-        "action_key": cfg.action_key,
-        "state_key": cfg.state_key,
+    """What the statistics depend on; training refuses statistics computed with different settings. A mixture
+    also records its roots (one dataset's statistics file, inside that dataset, does not)."""
+    meta = {
+        "action_key": _json_keys(cfg.action_key),
+        "state_key": _json_keys(cfg.state_key),
         "delta_mask": list(cfg.delta_mask),
         "head_horizon": model.head.horizon,
         "head_shift": model.head.shift,
@@ -89,6 +179,9 @@ def stats_meta(cfg: DataConfig, model: ModelConfig) -> dict:
         "reference_shift": model.reference.shift,
         "pad_steps": cfg.pad_steps,
     }
+    if len(cfg.roots) > 1:
+        meta["roots"] = list(cfg.roots)
+    return meta
 
 
 def norm_mode_for(cfg: DataConfig, model: ModelConfig) -> NormMode:
@@ -97,6 +190,11 @@ def norm_mode_for(cfg: DataConfig, model: ModelConfig) -> NormMode:
     if model.uses_agp:
         return "mean_std"
     return "quantile" if model.time_conditioning == "adarms" else "mean_std"
+
+
+def _root_names(roots: list[str] | None) -> list[str] | None:
+    """Datasets are matched by folder name, in order, so a mixture's statistics survive moving its datasets."""
+    return None if roots is None else [Path(r).name for r in roots]
 
 
 def check_stats_meta(normalizer: Normalizer, cfg: DataConfig, model: ModelConfig, source: str) -> None:
@@ -112,6 +210,8 @@ def check_stats_meta(normalizer: Normalizer, cfg: DataConfig, model: ModelConfig
     # The horizon only changes which steps were counted, not what they mean: a mismatch there is harmless.
     diff = {k: (have.get(k), v) for k, v in want.items() if k in ("action_key", "state_key", "delta_mask")
             and have.get(k) != v}  # fmt: skip
+    if _root_names(have.get("roots")) != _root_names(want.get("roots")):
+        diff["roots"] = (have.get("roots"), want.get("roots"))  # None: one dataset
     if diff:
         raise ValueError(
             f"{source}: statistics were computed with different settings (stats, now): {diff}; "
@@ -120,6 +220,10 @@ def check_stats_meta(normalizer: Normalizer, cfg: DataConfig, model: ModelConfig
 
 
 class ACoTDataset(torch.utils.data.Dataset):
+    """The samples of one dataset: `cfg.sources()[source]` (a mixture's datasets are one ACoTDataset each,
+    concatenated by acot.data.mixture). Its frames carry the state under the first dataset's state key, and its
+    actions are normalized with the first dataset's action statistics: the names one mixture shares."""
+
     def __init__(
         self,
         cfg: DataConfig,
@@ -127,29 +231,39 @@ class ACoTDataset(torch.utils.data.Dataset):
         normalizer: Normalizer | None,
         train: bool = True,
         dataset: LeRobotDataset | None = None,
+        source: int = 0,
     ):
         self.cfg, self.model, self.train = cfg, model, train
-        self.ds = dataset or LeRobotDataset(cfg.root)
-        self.cameras = _camera_map(cfg, model, self.ds)
-        self.actions = self.ds.column(cfg.action_key)
-        self.state = self.ds.column(cfg.state_key) if cfg.state_key in self.ds.features else None
+        sources = cfg.sources()
+        self.source = src = sources[source]
+        self.state_key, self.action_key = sources[0].state_key, sources[0].action_key
+        self.ds = dataset or LeRobotDataset(src.root)
+        self.cameras = _camera_map(src.cameras, model, self.ds)
+        self.actions = self.ds.column(src.action_key)
+        self.state = self.ds.column(src.state_key) if src.state_key in self.ds.features else None
+        for key, values in ((src.action_key, self.actions), (src.state_key, self.state)):
+            if values is not None and not np.isfinite(values).all():
+                row = int(np.argwhere(~np.isfinite(values.reshape(len(values), -1)))[0][0])
+                raise ValueError(f"{self.ds.root}: column {key!r} has NaN/inf (first at row {row})")
         if self.actions.shape[-1] > model.action_dim:
-            raise ValueError(f"dataset actions have {self.actions.shape[-1]} dims, the model only {model.action_dim}")
+            raise ValueError(f"{self.ds.root}: dataset actions {src.action_key!r} have {self.actions.shape[-1]} "
+                             f"dims, the model only {model.action_dim}")  # fmt: skip
         if cfg.delta_mask and len(cfg.delta_mask) != self.actions.shape[-1]:
-            raise ValueError(f"delta_mask has {len(cfg.delta_mask)} entries, the actions {self.actions.shape[-1]} dims")
+            raise ValueError(f"{self.ds.root}: delta_mask has {len(cfg.delta_mask)} entries, the actions "
+                             f"{src.action_key!r} {self.actions.shape[-1]} dims")  # fmt: skip
         if (cfg.delta_mask or cfg.use_state) and self.state is None:
             raise ValueError(
-                f"{self.ds.root}: the dataset has no state column {cfg.state_key!r} "
+                f"{self.ds.root}: the dataset has no state column {src.state_key!r} "
                 f"(features: {sorted(self.ds.features)}); set --data.state-key, or --data.use-state False"
             )
         self.normalizer = normalizer
         self.inputs = None
         if normalizer is not None:
-            self.inputs = InputTransform(model, normalizer, self.cameras, cfg.state_key, cfg.use_state, cfg.tokenizer,
-                                         cfg.prompt_style, cfg.augment_style)  # fmt: skip
+            self.inputs = InputTransform(model, normalizer, self.cameras, self.state_key, cfg.use_state,
+                                         cfg.tokenizer, cfg.prompt_style, cfg.augment_style)  # fmt: skip
             # Statistics from before the reference had its own (training refuses them for EAR models, see
             # check_stats_meta) normalized it with the action statistics; evaluating such a checkpoint keeps that.
-            self._reference_key = normalizer.reference_key(cfg.action_key)
+            self._reference_key = normalizer.reference_key(self.action_key)
         self._episode_end = np.zeros(len(self.ds), dtype=np.int64)
         for ep in self.ds.episodes:
             self._episode_end[ep.start : ep.start + ep.length] = ep.start + ep.length
@@ -166,10 +280,10 @@ class ACoTDataset(torch.utils.data.Dataset):
         return chunk, valid
 
     def frame(self, row: int) -> dict:
-        """The raw frame at `row`, under the dataset's keys (what a robot would send at inference)."""
+        """The raw frame at `row`, under the dataset's camera keys (what a robot would send at inference)."""
         out = {key: self.ds.image(key, row) for key in self.cameras.values()}
         if self.state is not None:
-            out[self.cfg.state_key] = self.state[row]
+            out[self.state_key] = self.state[row]
         out["prompt"] = self.ds.task(row)  # the frame's own task: LeRobot episodes may switch tasks
         return out
 
@@ -186,12 +300,25 @@ class ACoTDataset(torch.utils.data.Dataset):
         head, head_valid = self.action_chunk(row, m.head.horizon, m.head.shift)
         ref, ref_valid = self.action_chunk(row, m.reference.horizon, m.reference.shift)
         sample.update(
-            actions=torch.from_numpy(pad_to(norm.normalize(self.cfg.action_key, head), m.action_dim)),
+            actions=torch.from_numpy(pad_to(norm.normalize(self.action_key, head), m.action_dim)),
             actions_valid=torch.from_numpy(head_valid),
             reference=torch.from_numpy(pad_to(norm.normalize(self._reference_key, ref), m.action_dim)),
             reference_valid=torch.from_numpy(ref_valid),
         )
         return sample
+
+
+def check_same_dims(members: list[ACoTDataset]) -> None:
+    """Datasets trained on together must agree on their action and state dims (after their key maps)."""
+    for what in ("action", "state"):
+        rows = []  # (root, key, dims or None)
+        for m in members:
+            values = m.actions if what == "action" else m.state
+            rows.append((m.source.root, getattr(m.source, f"{what}_key"), None if values is None else values.shape[-1]))
+        if len({dims for _, _, dims in rows}) > 1:
+            detail = ", ".join(f"{root} {key!r}: {'none' if dims is None else dims}" for root, key, dims in rows)
+            raise ValueError(f"the datasets differ in {what} dims ({detail}); datasets trained on together need "
+                             f"the same {what} dims (choose the features with --data.{what}-key)")  # fmt: skip
 
 
 def collate_observations(samples: list[dict]) -> Observation:
@@ -225,20 +352,24 @@ def compute_stats(cfg: DataConfig, model: ModelConfig, mode: NormMode | None = N
     """Statistics of what the model is trained on: the state; the actions after the delta transform over every
     step of every head chunk (so delta statistics match the deltas the model sees); and, under
     REFERENCE_STATS_KEY, the same over every step of every EAR reference chunk (H_ref steps every s_ref frames).
+    Over a mixture, the statistics of all its datasets' frames together (whatever the sampling weights), under
+    the first dataset's names.
 
     As the official scripts/compute_norm_stats.py ("state", "actions", "coarse_actions" after the data
     transforms), steps past the episode end count as the repeated last frame they are trained as; under
     pad_steps="mask" only valid steps count. The official script samples ~10% of the batches and one frame of
     each; this uses every frame (the same quantities, without the sampling noise)."""
-    ds = ACoTDataset(cfg, model, normalizer=None, train=False)
+    members = [ACoTDataset(cfg, model, normalizer=None, train=False, source=i) for i in range(len(cfg.roots))]
+    check_same_dims(members)
     stats = {}
-    if ds.state is not None:
-        stats[cfg.state_key] = FeatureStats.of(ds.state)
-    for key, traj in ((cfg.action_key, model.head), (REFERENCE_STATS_KEY, model.reference)):
+    if members[0].state is not None:
+        stats[members[0].state_key] = FeatureStats.of(np.concatenate([ds.state for ds in members]))
+    for key, traj in ((members[0].action_key, model.head), (REFERENCE_STATS_KEY, model.reference)):
         chunks = []
-        for row in range(len(ds)):
-            chunk, valid = ds.action_chunk(row, traj.horizon, traj.shift)
-            chunks.append(chunk[valid])
+        for ds in members:
+            for row in range(len(ds)):
+                chunk, valid = ds.action_chunk(row, traj.horizon, traj.shift)
+                chunks.append(chunk[valid])
         stats[key] = FeatureStats.of(np.concatenate(chunks))
     return Normalizer(stats, mode or norm_mode_for(cfg, model), meta=stats_meta(cfg, model))
 
@@ -248,9 +379,9 @@ def inputs_spec(ds: ACoTDataset) -> dict:
     cfg = ds.cfg
     return {
         "cameras": ds.cameras,
-        "state_key": cfg.state_key,
+        "state_key": ds.state_key,
         "use_state": cfg.use_state,
-        "action_key": cfg.action_key,
+        "action_key": ds.action_key,
         "delta_mask": list(cfg.delta_mask),
         "tokenizer": cfg.tokenizer,
         "prompt_style": cfg.prompt_style,  # inference must build the same prompts (absent = "legacy" checkpoints)
@@ -258,5 +389,11 @@ def inputs_spec(ds: ACoTDataset) -> dict:
     }
 
 
-def default_stats_path(root: str | Path) -> Path:
-    return Path(root) / "meta" / "acot_norm_stats.json"
+def default_stats_path(root: str | Path | tuple[str, ...]) -> Path:
+    """<root>/meta/acot_norm_stats.json for one dataset; a mixture's statistics file is named explicitly."""
+    roots = (root,) if isinstance(root, str | Path) else tuple(root)
+    if len(roots) != 1:
+        raise ValueError(f"a mixture of {len(roots)} datasets has no default statistics file: write one with "
+                         f"`acot stats --root {' '.join(map(str, roots))} --output FILE` and train with "
+                         "--norm-stats FILE")  # fmt: skip
+    return Path(roots[0]) / "meta" / "acot_norm_stats.json"

@@ -137,7 +137,10 @@ class Normalizer:
             raise ValueError(f"{source}: malformed normalization statistics (missing {exc})") from None
 
     def save(self, path: str | Path) -> None:
-        Path(path).write_text(json.dumps(self.to_json(), indent=2))
+        """Through a temporary file and a rename: an interrupted `acot stats` leaves no half-written file."""
+        from acot.files import write_json
+
+        write_json(path, self.to_json())
 
     @classmethod
     def load(cls, path: str | Path) -> Normalizer:

@@ -1,8 +1,8 @@
 """The training loop: AdamW + grad clipping, warm-up + cosine schedule, EMA, atomic checkpoints, exact resume.
 
-Determinism: the rows, augmentation seeds, flow-matching noise and times of step k are pure functions of
-(seed, k), so a run resumed from step k continues with exactly the batches and noise an uninterrupted run
-would have used, and its loss curve matches.
+Determinism: the rows (acot.data.sampling), augmentation seeds, flow-matching noise and times of step k are pure
+functions of (seed, k), so a run resumed from step k continues with exactly the batches and noise an
+uninterrupted run would have used, and its loss curve matches.
 """
 
 from __future__ import annotations
@@ -21,15 +21,9 @@ import torch.distributed as dist
 from tqdm import tqdm
 
 from acot.config import ModelConfig, SizeName, make_config
-from acot.data.dataset import (
-    ACoTDataset,
-    DataConfig,
-    check_stats_meta,
-    collate,
-    default_stats_path,
-    inputs_spec,
-    norm_mode_for,
-)
+from acot.data.dataset import DataConfig, check_stats_meta, collate, default_stats_path, norm_mode_for
+from acot.data.mixture import MixtureDataset
+from acot.data.sampling import batch_sampler, step_generator
 from acot.data.transforms import Normalizer
 from acot.models import ACoTPolicy
 from acot.models.flow import sample_time
@@ -153,28 +147,6 @@ def lr_lambda(cfg: TrainConfig):
     return fn
 
 
-def step_generator(seed: int, step: int) -> torch.Generator:
-    return torch.Generator().manual_seed(seed * 1_000_003 + step)
-
-
-class StepBatches(torch.utils.data.Sampler):
-    """Batch k = rows drawn from a generator seeded by (seed, k), with per-sample augmentation seeds."""
-
-    def __init__(self, n: int, batch: int, seed: int, start: int, stop: int, part: slice = slice(None)):
-        """Yields the `part` of each global batch (a rank's slice under DDP)."""
-        self.n, self.batch, self.seed, self.start, self.stop, self.part = n, batch, seed, start, stop, part
-
-    def __iter__(self):
-        for k in range(self.start, self.stop):
-            g = step_generator(self.seed, k)
-            rows = torch.randint(0, self.n, (self.batch,), generator=g).tolist()
-            seeds = torch.randint(0, 2**31, (self.batch,), generator=g).tolist()
-            yield list(zip(rows, seeds, strict=True))[self.part]
-
-    def __len__(self) -> int:
-        return self.stop - self.start
-
-
 def _device(name: str) -> torch.device:
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
@@ -209,7 +181,7 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
     check_stats_meta(loaded, cfg.data, policy.cfg, str(stats_path))
     # The mode is a training setting (the file holds mean/std and quantiles); the checkpoint records it.
     normalizer = Normalizer(loaded.stats, norm_mode_for(cfg.data, policy.cfg), loaded.meta)
-    dataset = ACoTDataset(cfg.data, policy.cfg, normalizer, train=True)
+    dataset = MixtureDataset.build(cfg.data, policy.cfg, normalizer, train=True)
     out_dir = Path(cfg.out_dir)
     resume_from = None
     if cfg.resume:
@@ -250,13 +222,13 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
         ema = layout.load(state, optimizer)
         scheduler.load_state_dict(state["scheduler"])
         start, before_s = state["step"], state["train_s"]
-    config_json = {"model": policy.cfg.to_dict(), "train": dataclasses.asdict(cfg), "inputs": inputs_spec(dataset)}
+    config_json = {"model": policy.cfg.to_dict(), "train": dataclasses.asdict(cfg), "inputs": dataset.inputs_spec()}
     out_dir.mkdir(parents=True, exist_ok=True)
     local = cfg.batch_size // world
     mine = slice(rank * local, (rank + 1) * local)
     loader = torch.utils.data.DataLoader(
         dataset,
-        batch_sampler=StepBatches(len(dataset), cfg.batch_size, cfg.seed, start, cfg.steps, mine),
+        batch_sampler=batch_sampler(dataset.sizes, cfg.data.weights, cfg.batch_size, cfg.seed, start, cfg.steps, mine),
         collate_fn=collate,
         num_workers=cfg.num_workers,
         persistent_workers=cfg.num_workers > 0,
