@@ -128,7 +128,7 @@ def test_per_dataset_key_maps_give_one_batch_layout_and_each_frame_its_own_task(
         {"base_0_rgb": "observation.images.top", "wrist_0_rgb": "observation.images.hand"},
     ]
     obs, targets = collate([mix[3], mix[15 + 4]])
-    assert {k: v.tolist() for k, v in obs.image_masks.items()} == {"base_0_rgb": [True, True], "wrist_0_rgb": [True, True]}
+    assert {k: v.tolist() for k, v in obs.image_masks.items()} == {"base_0_rgb": [True] * 2, "wrist_0_rgb": [True] * 2}
     # The same camera of both datasets landed on the same model camera (camera 0 holds 40, camera 1 80).
     for key, level in (("base_0_rgb", 40), ("wrist_0_rgb", 80)):
         img = obs.images[key]
