@@ -6,11 +6,14 @@ import json
 import math
 import shutil
 
+import numpy as np
 import pytest
 import torch
 
 from acot.cli import main
+from acot.data import LeRobotDataset
 from acot.data.dataset import DataConfig
+from acot.policy import CheckpointPolicy
 from acot.training.checkpoint import latest_checkpoint
 from acot.training.train import TrainConfig, train
 from tests.data.helpers import write_keyed_dataset
@@ -35,7 +38,8 @@ def mixture(tmp_path_factory):
 def config(mixture, out, **kw) -> TrainConfig:
     a, b, stats = mixture
     data = DataConfig(root=(str(a), str(b)), weights=(3.0, 1.0), cameras=CAMERAS,
-                      state_key=("observation.state", "robot.state"), action_key=("action", "robot.action"))  # fmt: skip
+                      state_key=("observation.state", "robot.state"),
+                      action_key=("action", "robot.action"))  # fmt: skip
     base = TrainConfig(model="acot", size="tiny", data=data, norm_stats=str(stats), out_dir=str(out), steps=6,
                        batch_size=4, peak_lr=1e-3, warmup_steps=1, decay_steps=6, save_every=3, log_every=3,
                        device="cpu", tensorboard=False)  # fmt: skip
@@ -49,10 +53,22 @@ def test_a_weighted_mixture_trains_and_resumes_exactly(mixture, tmp_path):
     assert saved["train"]["data"]["root"] == [str(mixture[0]), str(mixture[1])]
     assert saved["train"]["data"]["weights"] == [3.0, 1.0]
     inputs = saved["inputs"]
-    assert inputs["state_key"] == "observation.state" and inputs["cameras"] == {"base_0_rgb": "observation.images.front"}
+    assert inputs["state_key"] == "observation.state"
+    assert inputs["cameras"] == {"base_0_rgb": "observation.images.front"}
     assert [d["frames"] for d in inputs["datasets"]] == [22, 23] and inputs["weights"] == [3.0, 1.0]
     assert json.loads((full["checkpoint"] / "norm_stats.json").read_text())["computed_with"]["roots"] == [
         str(mixture[0]), str(mixture[1])]  # fmt: skip
+    # The policy expects the first dataset's keys (and answers its frames in its action space).
+    policy = CheckpointPolicy(full["checkpoint"])
+    frame = LeRobotDataset(mixture[0])
+    reply = policy.infer(
+        {
+            "observation.images.front": frame.image("observation.images.front", 0),
+            "observation.state": frame.column("observation.state")[0],
+            "prompt": frame.task(0),
+        }
+    )
+    assert reply["actions"].shape == (10, 4) and np.isfinite(reply["actions"]).all()
     # Interrupted after step 3, resumed: the same batches, noise and losses as the uninterrupted run.
     split = config(mixture, tmp_path / "split")
     train(split, progress=False)

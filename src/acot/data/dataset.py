@@ -10,6 +10,7 @@ The reference is normalized with its own statistics (REFERENCE_STATS_KEY), as th
 
 from __future__ import annotations
 
+import os
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -82,8 +83,10 @@ class DataConfig:
         # the same object, and saves the same JSON, however it was written).
         for name in ("root", "state_key", "action_key"):
             value = getattr(self, name)
-            if isinstance(value, list | tuple):
-                value = tuple(str(v) for v in value)
+            if isinstance(value, os.PathLike):
+                object.__setattr__(self, name, os.fspath(value))
+            elif isinstance(value, list | tuple):
+                value = tuple(os.fspath(v) for v in value)
                 object.__setattr__(self, name, value[0] if len(value) == 1 else value or "")
         for name in ("weights", "delta_mask"):
             object.__setattr__(self, name, tuple(getattr(self, name)))
