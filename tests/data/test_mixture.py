@@ -10,9 +10,10 @@ import pytest
 import torch
 
 from acot.config import make_config
-from acot.data.dataset import DataConfig, check_stats_meta, collate, compute_stats, default_stats_path
+from acot.data.dataset import DataConfig, check_stats_meta, collate, compute_stats, default_stats_path, stats_meta
 from acot.data.mixture import MixtureDataset
 from acot.data.sampling import StepBatches, WeightedBatches, batch_sampler
+from acot.data.transforms import Normalizer
 from tests.data.helpers import write_keyed_dataset
 
 REPO = Path(__file__).resolve().parents[2]
@@ -201,6 +202,10 @@ def test_statistics_of_another_mixture_are_refused(two):
                          "one.json")  # fmt: skip
     with pytest.raises(ValueError, match=r"'state_key': \(\['observation.state', 'robot.state'\], 'robot.state'\)"):
         check_stats_meta(norm, dataclasses.replace(cfg, state_key="robot.state"), MODEL, "mix.json")
+    # One name for every dataset is the same setting however it is written.
+    same = dataclasses.replace(cfg, state_key="s")
+    written = Normalizer(norm.stats, "mean_std", stats_meta(same, MODEL))
+    check_stats_meta(written, dataclasses.replace(same, state_key=("s", "s")), MODEL, "same.json")
 
 
 def test_configs_saved_with_one_root_load_unchanged():

@@ -165,16 +165,18 @@ def _camera_map(cameras: dict[str, str], model: ModelConfig, ds: LeRobotDataset)
     return mapping
 
 
-def _json_keys(keys: str | tuple[str, ...]) -> str | list[str]:
-    return keys if isinstance(keys, str) else list(keys)
+def _keys_meta(keys: list[str]) -> str | list[str]:
+    """One name when every dataset uses it (however it was written), else the per-dataset list."""
+    return keys[0] if len(set(keys)) == 1 else keys
 
 
 def stats_meta(cfg: DataConfig, model: ModelConfig) -> dict:
     """What the statistics depend on; training refuses statistics computed with different settings. A mixture
     also records its roots (one dataset's statistics file, inside that dataset, does not)."""
+    sources = cfg.sources()
     meta = {
-        "action_key": _json_keys(cfg.action_key),
-        "state_key": _json_keys(cfg.state_key),
+        "action_key": _keys_meta([s.action_key for s in sources]),
+        "state_key": _keys_meta([s.state_key for s in sources]),
         "delta_mask": list(cfg.delta_mask),
         "head_horizon": model.head.horizon,
         "head_shift": model.head.shift,
