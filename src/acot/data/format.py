@@ -1,7 +1,8 @@
-"""The LeRobot dataset format on disk: paths, feature conventions, file-size defaults, and the error every
-reader and writer raises.
+"""The LeRobot dataset format on disk: paths, feature conventions, file-size defaults, the episode record the
+reader builds, and the error every reader and writer raises.
 
-Layout (codebase_version v3.0, as `lerobot` 0.6 writes it):
+Layout (codebase_version v3.0, as `lerobot` 0.6 writes it; the reader also opens v2.1 and v2.0, see
+`acot.data.reader_v2`):
     meta/info.json                                   features, fps, path templates, totals, file size limits
     meta/stats.json                                  per-feature statistics (optional for reading)
     meta/tasks.parquet                               task_index column, the task string as the pandas index
@@ -16,6 +17,7 @@ Anything malformed raises `DatasetError` naming the file and the problem.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -53,6 +55,30 @@ IMAGE_TYPE = pa.struct([("bytes", pa.binary()), ("path", pa.string())])
 
 class DatasetError(ValueError):
     """A dataset on disk is missing something or is inconsistent; the message names the file."""
+
+
+@dataclass(frozen=True)
+class VideoSpan:
+    """Where one episode's frames of one camera lie: a file and the time of the episode's first frame in it."""
+
+    path: Path
+    from_timestamp: float
+    to_timestamp: float | None
+
+
+@dataclass(frozen=True)
+class Episode:
+    index: int
+    length: int
+    start: int  # first global frame row
+    tasks: tuple[str, ...]  # every task of the episode (a frame's own task is its task_index)
+    video: dict[str, VideoSpan]  # camera -> its file and start time
+    source: str = ""  # the episode metadata file (and line) this record came from
+
+    @property
+    def task(self) -> str:
+        """The episode's first task (episodes LeRobot writes may hold several; see LeRobotDataset.task)."""
+        return self.tasks[0] if self.tasks else ""
 
 
 def read_parquet(path: Path, columns: list[str] | None = None) -> pa.Table:

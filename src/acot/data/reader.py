@@ -1,15 +1,18 @@
-"""Reading a local LeRobot dataset (codebase_version v3.0) with pyarrow and av, no `lerobot` dependency.
+"""Reading a local LeRobot dataset (codebase_version v3.0, v2.1 or v2.0) with pyarrow and av, no `lerobot`
+dependency.
 
-Reading checks at open what training needs: the episode rows' `videos/<camera>/...` columns, the task of every
-frame, and every video's frame count and size (from the container, nothing decoded). Frames are decoded on demand
-(`acot.data.video`), so memory does not grow with the video length and DataLoader workers each keep their own
-decoders. Anything malformed raises `DatasetError` naming the file and the problem.
+The layouts differ in where episodes, tasks and frames are listed (v3: parquet metadata, several episodes per data
+and video file; v2.x: `meta/*.jsonl`, one parquet and one mp4 per camera per episode, read by
+`acot.data.reader_v2`); past that one class serves them all. Reading checks at open what training needs: every
+episode's rows and files, the task of every frame, and every video's frame count and size (from the container,
+nothing decoded). Frames are decoded on demand (`acot.data.video`), so memory does not grow with the video length
+and DataLoader workers each keep their own decoders. Anything malformed raises `DatasetError` naming the file and
+the problem.
 """
 
 from __future__ import annotations
 
 import io
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -21,58 +24,49 @@ from acot.data.format import (
     TASKS_PATH,
     VIDEO_PATH,
     DatasetError,
+    Episode,
+    VideoSpan,
     numeric_column,
     parquet_columns,
     read_parquet,
 )
+from acot.data.reader_v2 import V2_VERSIONS, read_v2
 from acot.data.video import VideoFiles, probe_video
 from acot.files import read_json
 
-
-@dataclass(frozen=True)
-class VideoSpan:
-    """Where one episode's frames of one camera lie: a file and the time of the episode's first frame in it."""
-
-    path: Path
-    from_timestamp: float
-    to_timestamp: float | None
-
-
-@dataclass(frozen=True)
-class Episode:
-    index: int
-    length: int
-    start: int  # first global frame row
-    tasks: tuple[str, ...]  # every task of the episode (a frame's own task is its task_index)
-    video: dict[str, VideoSpan]  # camera -> its file and start time
-    source: str = ""  # the episode metadata file this row came from
-
-    @property
-    def task(self) -> str:
-        """The episode's first task (episodes LeRobot writes may hold several; see LeRobotDataset.task)."""
-        return self.tasks[0] if self.tasks else ""
+__all__ = ["Episode", "LeRobotDataset", "VideoSpan"]
 
 
 class LeRobotDataset:
-    """Random access to the frames of a local LeRobot v3 dataset."""
+    """Random access to the frames of a local LeRobot dataset (v3.x, v2.1 or v2.0; `version` says which)."""
 
     def __init__(self, root: str | Path, max_open_videos: int = 8):
         self.root = Path(root)
-        self.info = read_json(self.root / "meta/info.json", DatasetError, "not found: not a LeRobot v3 dataset folder?")
-        version = str(self.info.get("codebase_version", ""))
-        if not version.startswith("v3"):
-            raise DatasetError(f"{self.root / 'meta/info.json'}: codebase_version {version!r}, expected v3.x")
+        info_path = self.root / "meta/info.json"
+        self.info = read_json(info_path, DatasetError, "not found: not a LeRobot dataset folder?")
+        self.version = str(self.info.get("codebase_version", ""))
+        if not (self.version.startswith("v3") or self.version in V2_VERSIONS):
+            raise DatasetError(f"{info_path}: codebase_version {self.version!r}, expected v3.x, v2.1 or v2.0")
         for key in ("features", "fps"):
             if key not in self.info:
-                raise DatasetError(f"{self.root / 'meta/info.json'}: missing key {key!r}")
+                raise DatasetError(f"{info_path}: missing key {key!r}")
         self.fps = float(self.info["fps"])
         self.features: dict = self.info["features"]
         self.camera_keys = [k for k, f in self.features.items() if f.get("dtype") in ("video", "image")]
         self.video_keys = [k for k in self.camera_keys if self.features[k]["dtype"] == "video"]
-        self.tasks = self._read_tasks()
-        self.episodes = self._read_episodes()
+        if self.version.startswith("v3"):
+            self._tasks_file = self.root / TASKS_PATH
+            self.tasks = self._read_tasks()
+            self.episodes = self._read_episodes()
+            files = sorted((self.root / "data").glob("chunk-*/file-*.parquet"))
+            if not files:
+                raise DatasetError(f"{self.root / 'data'}: no data parquet files")
+        else:
+            layout = read_v2(self.root, self.info, self.video_keys)
+            self._tasks_file, self.tasks, self.episodes, files = layout.tasks_file, layout.tasks, layout.episodes, \
+                layout.data_files  # fmt: skip
         self._episode_pos = {e.index: i for i, e in enumerate(self.episodes)}
-        self._columns, self._images = self._read_data()
+        self._columns, self._images = self._read_data(files)
         self._check()
         self._check_videos()
         self._videos = VideoFiles(max_open_videos)
@@ -133,15 +127,17 @@ class LeRobotDataset:
                                f"{sorted({i for i in seen if seen.count(i) > 1})}")  # fmt: skip
         return episodes
 
-    def _read_data(self) -> tuple[dict[str, np.ndarray], dict[str, pa.ChunkedArray]]:
-        files = sorted((self.root / "data").glob("chunk-*/file-*.parquet"))
-        if not files:
-            raise DatasetError(f"{self.root / 'data'}: no data parquet files")
+    def _read_data(self, files: list[Path]) -> tuple[dict[str, np.ndarray], dict[str, pa.ChunkedArray]]:
+        """The data files' rows in order: numeric columns as arrays, image columns as arrow cells."""
         columns: dict[str, list[np.ndarray]] = {}
         images: dict[str, list] = {k: [] for k in self.camera_keys if self.features[k]["dtype"] == "image"}
+        skip = ("string", "language", "video", "image")
+        numeric = [k for k, f in self.features.items() if f.get("dtype") not in skip]
+        required = dict.fromkeys(["episode_index", "frame_index", "index", "task_index", *numeric, *images])
+        required.pop("timestamp", None)  # optional: frame_index / fps stands in for it
         for path in files:
             table = read_parquet(path)
-            for key in ("action", "episode_index", "frame_index", "index", "task_index", *images):
+            for key in required:
                 if key not in table.column_names:
                     raise DatasetError(f"{path}: missing column {key!r} (columns: {table.column_names})")
             for name in table.column_names:
@@ -158,7 +154,7 @@ class LeRobotDataset:
                     raise DatasetError(f"{path}: column {name!r} has NaN/inf (first at row {row})")
             unknown = sorted(set(columns["task_index"][-1].tolist()) - set(self.tasks))
             if unknown:
-                raise DatasetError(f"{path}: task_index values {unknown} are not in {self.root / TASKS_PATH} "
+                raise DatasetError(f"{path}: task_index values {unknown} are not in {self._tasks_file} "
                                    f"(which has {sorted(self.tasks)})")  # fmt: skip
         try:
             chunks = {k: pa.chunked_array(v, type=v[0].type if v else IMAGE_TYPE) for k, v in images.items()}
