@@ -242,7 +242,7 @@ class LeRobotDataset:
             data = cell["bytes"] if isinstance(cell, dict) else cell
             if data is None and isinstance(cell, dict) and cell.get("path"):
                 data = (self.root / cell["path"]).read_bytes()
-            return np.asarray(Image.open(io.BytesIO(data)).convert("RGB"))
+            return np.array(Image.open(io.BytesIO(data)).convert("RGB"))  # writable, as decoded video frames are
         ep = self.episodes[self._episode_of(row)]
         span = ep.video[camera]
         # As LeRobot: the frame shown at the episode's start time in the file plus the row's timestamp.
