@@ -36,7 +36,9 @@ test-libero: $(STAMP)
 	$(BIN)/python -m pytest -q -m libero
 
 # LeRobot datasets both ways with the real lerobot[dataset] 0.6.1 (Python 3.12 side venv made on first use under
-# ~/.cache/acot/lerobot-venv by scripts/lerobot_dataset_interop.py; ~5 GB the first time, then ~2 minutes).
+# ~/.cache/acot/lerobot-venv by scripts/lerobot_dataset_interop.py; ~5 GB the first time, then ~2 minutes), and
+# v2.1 / v2.0 datasets lerobot 0.3.3 writes (Python 3.11 side venv ~/.cache/acot/lerobot033-venv made by
+# scripts/lerobot_v2_golden.py; several GB the first time, then ~15 s).
 test-lerobot: $(STAMP)
 	$(BIN)/python -m pytest -q -m lerobot
 

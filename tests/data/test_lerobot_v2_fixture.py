@@ -97,14 +97,16 @@ def _lines(path: Path, edit) -> None:
 def test_a_missing_episode_file_is_named(copy):
     root = copy / "dataset"
     (root / "data/chunk-001/episode_000002.parquet").unlink()
-    with pytest.raises(DatasetError, match=r"episode_000002.parquet: file not found \(episode 2, .*episodes.jsonl, line 3"):
+    match = r"episode_000002.parquet: file not found \(episode 2, .*episodes.jsonl, line 3"
+    with pytest.raises(DatasetError, match=match):
         LeRobotDataset(root)
 
 
 def test_a_missing_episode_video_is_named(copy):
     root = copy / "dataset"
     (root / f"videos/chunk-001/{FRONT}/episode_000003.mp4").unlink()
-    with pytest.raises(DatasetError, match=rf"episode_000003.mp4: video file not found \(camera '{FRONT}', episodes \[3\]"):
+    match = rf"episode_000003.mp4: video file not found \(camera '{FRONT}', episodes \[3\]"
+    with pytest.raises(DatasetError, match=match):
         LeRobotDataset(root)
 
 

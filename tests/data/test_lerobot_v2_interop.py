@@ -1,0 +1,31 @@
+"""LeRobot v2.1 / v2.0 datasets fresh from the real `lerobot` 0.3.3 (`make test-lerobot`).
+
+scripts/lerobot_v2_golden.py (its side venv made on first use) has LeRobot record a v2.1 dataset, derive the v2.0
+one and read both back; our reader must give every value it gave, and the committed fixtures must be what it
+writes today.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import pytest
+
+from tests.data.test_lerobot_v2_fixture import VERSIONS, assert_reads_as_lerobot
+
+pytestmark = pytest.mark.lerobot
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "scripts"))
+import lerobot_v2_golden as golden  # noqa: E402
+
+
+def test_we_read_what_lerobot_033_writes_today(tmp_path):
+    folders = golden.generate(tmp_path)
+    for version, folder in folders.items():
+        assert_reads_as_lerobot(folder)
+        files = sorted(str(p.relative_to(folder)) for p in folder.rglob("*") if p.is_file())
+        committed = VERSIONS[version]
+        assert files == sorted(str(p.relative_to(committed)) for p in committed.rglob("*") if p.is_file())
+        for name in ("expected.safetensors", "expected.json", "dataset/meta/info.json", "dataset/meta/episodes.jsonl"):
+            assert (folder / name).read_bytes() == (committed / name).read_bytes(), (version, name)
