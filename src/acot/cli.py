@@ -261,6 +261,14 @@ def serve(
     run_server(policy, cfg)
 
 
+def convert_dataset(src: tyro.conf.Positional[str], dst: tyro.conf.Positional[str]) -> None:
+    """Rewrite the LeRobot dataset SRC (v3.0, v2.1 or v2.0) as a LeRobot v3.0 dataset DST, which must not exist:
+    numbers and each frame's task exactly, image cameras losslessly, video cameras encoded again (AV1)."""
+    from acot.data.convert import convert_dataset as run
+
+    print(f"wrote {run(src, dst)}")
+
+
 def export(checkpoint: tyro.conf.Positional[str], out: tyro.conf.Positional[str],
            weights: Literal["ema", "model"] = "ema") -> None:  # fmt: skip
     """Write CHECKPOINT (a step folder, or a run folder: its latest) as a self-contained policy folder OUT:
@@ -348,6 +356,7 @@ COMMANDS: dict[str, Callable[..., None]] = {
     "presets": presets,
     "demo": demo,
     "stats": stats,
+    "convert-dataset": convert_dataset,
     "collect": collect,
     "eval": evaluate,
     "robustness": robustness,
