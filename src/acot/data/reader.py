@@ -63,8 +63,8 @@ class LeRobotDataset:
                 raise DatasetError(f"{self.root / 'data'}: no data parquet files")
         else:
             layout = read_v2(self.root, self.info, self.video_keys)
-            self._tasks_file, self.tasks, self.episodes, files = layout.tasks_file, layout.tasks, layout.episodes, \
-                layout.data_files  # fmt: skip
+            self._tasks_file, self.tasks, self.episodes = layout.tasks_file, layout.tasks, layout.episodes
+            files = layout.data_files
         self._episode_pos = {e.index: i for i, e in enumerate(self.episodes)}
         self._columns, self._images = self._read_data(files)
         self._check()

@@ -95,9 +95,9 @@ def read_v2(root: Path, info: dict, video_keys: list[str]) -> V2Layout:
     other and against info.json: every episode's parquet file exists and holds as many rows as episodes.jsonl
     says, no data file is left unlisted, every episode task is a known task, and the totals agree."""
     info_path = root / "meta/info.json"
-    chunks_size = _int(info.get("chunks_size"), str(info_path), "chunks_size") or None
-    if chunks_size is None:
-        raise DatasetError(f"{info_path}: 'chunks_size' must be positive")
+    chunks_size = _int(info.get("chunks_size"), str(info_path), "chunks_size")
+    if chunks_size == 0:
+        raise DatasetError(f"{info_path}: 'chunks_size' is 0, expected the number of episodes per chunk folder")
     data_template = info.get("data_path") or V2_DATA_PATH
     video_template = info.get("video_path")
     if video_keys and not video_template:
