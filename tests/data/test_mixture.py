@@ -218,3 +218,24 @@ def test_configs_saved_with_one_root_load_unchanged():
     assert DataConfig(root=["x"]) == DataConfig(root="x") and DataConfig(root=("x",), state_key=["s"]).state_key == "s"
     mix = DataConfig(root=("x", "y"), weights=(2.0, 1.0), state_key=("s", "t"))
     assert DataConfig(**json.loads(json.dumps(dataclasses.asdict(mix)))) == mix
+
+
+def test_lerobot_v2_and_v3_datasets_mix():
+    """The v2.1 dataset lerobot 0.3.3 recorded and the v3 one lerobot 0.6.1 recorded, as one mixture: one
+    normalization over the frames lerobot reads from both, each frame with the task lerobot gives it."""
+    from safetensors.numpy import load_file
+
+    fixtures = REPO / "tests" / "fixtures"
+    names = ("lerobot_dataset_v21", "lerobot_dataset_v3")
+    cfg = DataConfig(root=tuple(str(fixtures / n / "dataset") for n in names))
+    stats = compute_stats(cfg, MODEL)
+    theirs = [load_file(str(fixtures / n / "expected.safetensors")) for n in names]
+    state = np.concatenate([t["observation.state"] for t in theirs]).astype(np.float64)
+    got = stats.stats["observation.state"]
+    for name, value in (("mean", state.mean(0)), ("std", state.std(0)), ("q01", np.quantile(state, 0.01, axis=0)),
+                        ("q99", np.quantile(state, 0.99, axis=0))):  # fmt: skip
+        np.testing.assert_allclose(getattr(got, name), value, rtol=1e-12, atol=1e-12, err_msg=name)
+    mix = MixtureDataset.build(cfg, MODEL, stats, train=False)
+    assert [m.ds.version for m in mix.members] == ["v2.1", "v3.0"] and len(mix) == len(state)
+    tasks = [t for n in names for t in json.loads((fixtures / n / "expected.json").read_text())["task"]]
+    assert [mix.frame(i)["prompt"] for i in range(len(mix))] == tasks
