@@ -146,12 +146,16 @@ def collect(
     print(f"wrote {run_collect(cfg)}")
 
 
-def _eval_config(sim, tasks, episodes, replan, max_steps, workers, perturb, seed, videos, image_size, compile=False):
+Protocol = Literal["default", "acot", "openpi"]
+
+
+def _eval_config(sim, tasks, episodes, replan, max_steps, workers, perturb, seed, videos, image_size, compile=False,
+                 protocol: Protocol = "default"):  # fmt: skip
     from acot.eval.rollout import EvalConfig
 
     return EvalConfig(tasks=tasks, episodes=episodes, replan=replan, max_steps=max_steps, workers=workers,
                       perturb=perturb, seed=seed, videos=videos, image_size=image_size, sim=sim,
-                      compile=compile)  # fmt: skip
+                      compile=compile, protocol="" if protocol == "default" else protocol)  # fmt: skip
 
 
 def evaluate(
@@ -160,7 +164,8 @@ def evaluate(
     sim: Simulator = "metaworld",
     tasks: tuple[str, ...] = (),
     episodes: int = 10,
-    replan: int = 5,
+    protocol: Protocol = "default",
+    replan: int = 0,
     max_steps: int = 0,
     workers: int = 2,
     perturb: str = "",
@@ -170,17 +175,21 @@ def evaluate(
     compile: bool = False,
 ) -> None:
     """Roll POLICY (a checkpoint folder, or ws://host:port of `acot serve`) out; prints success per task with
-    95% CIs and writes OUT (default: POLICY/eval or runs/eval) with report.md, videos, plots.
-    --sim libero --tasks libero_spatial libero_object libero_goal libero_10 runs the paper's LIBERO suites from
-    the official initial states (--episodes 50 is the standard protocol). 0 for --max-steps / --image-size
-    means the simulator's default (Meta-World 200 steps at 112 px; LIBERO the suite's limit at 224 px).
+    95% CIs and writes OUT (default: POLICY/eval or runs/eval) with report.md, results.json, videos, plots.
+    --sim libero --tasks libero_spatial libero_object libero_goal libero_10 --episodes 50 runs the paper's LIBERO
+    suites from the official initial states under --protocol acot (the default: the official ACoT-VLA client's
+    episodes, which measured the paper's numbers: 3x openpi's step limits, 10 settle steps, replan every 5, numpy
+    seeded with 7 once per task) or --protocol openpi (openpi's client: its step limits, otherwise the same).
+    0 for --replan / --max-steps / --image-size means the protocol's / simulator's default (Meta-World: replan 5,
+    200 steps, 112 px; LIBERO: replan 5, the protocol's suite limit, 224 px); an override is named in the report.
     --perturb DIM[:LEVEL] applies one robustness dimension (camera robot language light background noise
     layout; level 1-3). --compile runs a checkpoint's model compiled (torch.compile, compiled once per worker
     before its first episode)."""
     from acot.eval.report import success_table
     from acot.eval.rollout import evaluate as run_eval
 
-    cfg = _eval_config(sim, tasks, episodes, replan, max_steps, workers, perturb, seed, videos, image_size, compile)
+    cfg = _eval_config(sim, tasks, episodes, replan, max_steps, workers, perturb, seed, videos, image_size, compile,
+                       protocol)  # fmt: skip
     folder = out or (f"{policy.rstrip('/')}/eval" if "://" not in policy else "runs/eval")
     result = run_eval(policy, cfg, folder)
     print(success_table(result["summary"]))
@@ -194,17 +203,19 @@ def robustness(
     level: int = 2,
     tasks: tuple[str, ...] = (),
     episodes: int = 10,
-    replan: int = 5,
+    protocol: Protocol = "default",
+    replan: int = 0,
     max_steps: int = 0,
     workers: int = 2,
     seed: int = 0,
     image_size: int = 0,
 ) -> None:
-    """All seven perturbation dimensions at LEVEL, printed as the paper's LIBERO-Plus table (resumable)."""
+    """All seven perturbation dimensions at LEVEL, printed as the paper's LIBERO-Plus table (resumable).
+    --protocol, --replan and --max-steps as for `acot eval`."""
     from acot.eval.robustness import robustness as run_robustness
     from acot.eval.robustness import robustness_table
 
-    cfg = _eval_config(sim, tasks, episodes, replan, max_steps, workers, "", seed, 0, image_size)
+    cfg = _eval_config(sim, tasks, episodes, replan, max_steps, workers, "", seed, 0, image_size, False, protocol)
     folder = out or (f"{policy.rstrip('/')}/robustness" if "://" not in policy else "runs/robustness")
     print(robustness_table({policy: run_robustness(policy, cfg, folder, level)}))
 

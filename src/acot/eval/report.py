@@ -26,6 +26,26 @@ def success_table(summary: dict, title: str = "") -> str:
     return "\n".join(lines) + "\n"
 
 
+def protocol_text(p: dict) -> str:
+    """A report's account of its episode protocol (EvalConfig.protocol_record): one markdown paragraph."""
+    source = f" ({p['source']})" if p.get("source") else ""
+    override = p.get("max_steps_override", 0)
+    limits = ", ".join(f"{s} {n}" for s, n in p["step_limits"].items())
+    runs = ", ".join(f"{s} {n}" for s, n in p["steps_run"].items())
+    steps = f"at most {runs} policy steps"
+    if override:
+        steps += f" (--max-steps {override} overrides the protocol's {limits})"
+    elif runs != limits:
+        steps += f" (the protocol's {limits}, capped by the env's horizon of {p['horizon']} steps with settling)"
+    replan = f" (--replan overrides the protocol's {p['protocol_replan_steps']})"
+    replan = "" if p["replan_source"] == "protocol" else replan
+    settle = f"{p['settle_steps']} settle steps (no-op actions, not counted), then " if p["settle_steps"] else ""
+    return (
+        f"Protocol {p['name']}{source}: {settle}{steps}; replan every {p['replan_steps']} steps{replan}; env "
+        f"seed: {p['env_seed']}; initial states: {p['initial_states']}.\n"
+    )
+
+
 def plot_reference(recording: dict, path: Path, title: str) -> None:
     """Executed actions over time (lines) and, at every re-plan, the EAR reference chunk (dots, every
     `shift` steps ahead) and the head's chunk (thin lines)."""
@@ -64,8 +84,9 @@ def write_report(out: dict, folder: Path, fps: int = 20) -> None:
     (folder / "plots").mkdir(exist_ok=True)
     lines = ["# Evaluation report", "", success_table(out["summary"]), ""]
     cfg = out["config"]
-    lines.append(f"Replan every {cfg['replan']} steps, at most {cfg['max_steps']} steps, "
-                 f"perturbation: {cfg['perturb'] or 'none'}, seed {cfg['seed']}. Evaluation configurations come "
+    if "protocol" in out:
+        lines.append(protocol_text(out["protocol"]))
+    lines.append(f"Perturbation: {cfg['perturb'] or 'none'}, seed {cfg['seed']}. Evaluation configurations come "
                  "from a different benchmark seed than the training demonstrations (unseen).\n")  # fmt: skip
     for r in out["episodes"]:
         rec = r.get("recording")

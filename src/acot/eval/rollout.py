@@ -25,12 +25,14 @@ from acot.sim.perturb import Perturbation
 
 @dataclass(frozen=True)
 class EvalConfig:
-    """Empty tasks / cameras and a zero image size or step limit mean the simulator's defaults."""
+    """Empty tasks / cameras / protocol and a zero image size, replan or step limit mean the simulator's (and its
+    protocol's) defaults. The protocol, the replanning it implies and each suite's step limit go into every report
+    (`protocol_record`), with the overrides named as such."""
 
     tasks: tuple[str, ...] = ()  # Meta-World task names, or LIBERO SUITE or SUITE/INDEX
     episodes: int = 10  # per task; episode k uses configuration k of the evaluation split (unseen in training)
-    replan: int = 5  # actions executed from each chunk before the policy is asked again
-    max_steps: int = 0  # 0: Meta-World 200 (its experts need at most ~100 here), LIBERO the suite's limit
+    replan: int = 0  # actions executed from each chunk before the policy is asked again; 0: the protocol's (5)
+    max_steps: int = 0  # 0: Meta-World 200 (its experts need at most ~100 here), LIBERO the protocol's suite limit
     workers: int = 1
     perturb: str = ""  # DIM[:LEVEL], e.g. "camera:2"; "" = none
     seed: int = 0  # policy noise and perturbation seed
@@ -42,22 +44,39 @@ class EvalConfig:
     # policy, one thread is fastest (LIBERO, 2 busy cores: 127 ms per chunk vs 571 ms with 2 threads); 0 = leave
     policy_threads: int = 1
     compile: bool = False  # a checkpoint's model compiled (acot.models.compile) in each process that runs it
+    # LIBERO: the official client whose episodes to run (sim/libero_protocol.py): "acot" (the default: the paper's
+    # numbers) or "openpi"; Meta-World has one protocol ("")
+    protocol: str = ""
 
     def __post_init__(self) -> None:
-        if self.episodes <= 0 or self.replan <= 0 or self.max_steps < 0 or self.workers <= 0:
-            raise ValueError("episodes, replan and workers must be positive, max_steps >= 0")
+        if self.episodes <= 0 or self.replan < 0 or self.max_steps < 0 or self.workers <= 0:
+            raise ValueError("episodes and workers must be positive, replan and max_steps >= 0")
         if self.perturb:
             Perturbation.parse(self.perturb)
         resolved = registry.resolve(self.sim, self.tasks, self.cameras, self.image_size)
         for name, value in zip(("tasks", "cameras", "image_size"), resolved, strict=True):
             object.__setattr__(self, name, value)
+        protocol, replan = registry.check_protocol(self.sim, self.protocol)
+        object.__setattr__(self, "protocol", protocol)
+        object.__setattr__(self, "replan", self.replan or replan)
+        record = self.protocol_record()
+        if self.max_steps and any(self.max_steps > n for n in record["steps_run"].values()):
+            raise ValueError(
+                f"max_steps {self.max_steps}: LIBERO's env stops after {record['horizon']} steps, "
+                f"{record['settle_steps']} of them settling; at most {min(record['steps_run'].values())}"
+            )
+
+    def protocol_record(self) -> dict:
+        """The episode protocol as reports keep it (registry.protocol_record), this run's overrides named."""
+        return registry.protocol_record(self.sim, self.protocol, self.tasks, self.max_steps, self.replan)
 
     def perturbation(self) -> Perturbation | None:
         return Perturbation.parse(self.perturb, self.seed) if self.perturb else None
 
 
 def make_env(cfg: EvalConfig, task: str):
-    return registry.make_env(cfg.sim, task, "eval", cfg.cameras, cfg.image_size, cfg.perturbation())
+    return registry.make_env(cfg.sim, task, "eval", cfg.cameras, cfg.image_size, cfg.perturbation(),
+                             protocol=cfg.protocol, max_steps=cfg.max_steps)  # fmt: skip
 
 
 def run_episode(env, policy: Policy, episode: int, cfg: EvalConfig, record: bool) -> dict:
@@ -81,7 +100,7 @@ def run_episode(env, policy: Policy, episode: int, cfg: EvalConfig, record: bool
         executed.append(np.asarray(action, dtype=np.float32))
         frame, success = env.step(action)
     result = {"task": env.task, "episode": episode, "success": success, "length": env.elapsed,
-              "latency_ms": latency, "prompt": env.prompt}  # fmt: skip
+              "step_limit": limit, "latency_ms": latency, "prompt": env.prompt}  # fmt: skip
     if record:
         video.append(np.concatenate([frame[env.camera_key(c)] for c in env.cameras], axis=1))
         ref_shift = getattr(policy, "metadata", {}).get("reference_shift", 2)
@@ -162,7 +181,7 @@ def evaluate(policy: Policy | str, cfg: EvalConfig, out_dir: str | Path | None =
     bar.close()
     order = {(t, e): i for i, (_, t, e, _) in enumerate(jobs)}
     results.sort(key=lambda r: order[(r["task"], r["episode"])])
-    out = {"config": asdict(cfg), "summary": summarize(results), "episodes": results}
+    out = {"config": asdict(cfg), "protocol": cfg.protocol_record(), "summary": summarize(results), "episodes": results}
     if out_dir is not None:
         from acot.eval.report import write_report
 
@@ -172,8 +191,13 @@ def evaluate(policy: Policy | str, cfg: EvalConfig, out_dir: str | Path | None =
     return out
 
 
-# What decides an episode's outcome besides the policy: saved results are reused only when these agree.
+# What decides an episode's outcome besides the policy: saved results are reused only when these agree (and, on
+# LIBERO, the protocol: episode_keys). The grids' records keep these keys.
 EPISODE_KEYS = ("tasks", "episodes", "replan", "max_steps", "perturb", "seed", "image_size", "cameras", "sim")
+
+
+def episode_keys(cfg: EvalConfig) -> tuple[str, ...]:
+    return EPISODE_KEYS + (("protocol",) if cfg.sim == "libero" else ())
 
 
 def evaluate_cached(policy: Policy | str, cfg: EvalConfig, out_dir: Path, progress: bool = True) -> dict:
@@ -185,7 +209,7 @@ def evaluate_cached(policy: Policy | str, cfg: EvalConfig, out_dir: Path, progre
         return evaluate(policy, cfg, out_dir, progress=progress)
     saved = json.loads(done.read_text())
     want = json.loads(json.dumps(asdict(cfg)))  # tuples -> lists, as saved
-    differ = [k for k in EPISODE_KEYS if saved.get("config", {}).get(k) != want[k]]
+    differ = [k for k in episode_keys(cfg) if saved.get("config", {}).get(k) != want[k]]
     if differ:
         was = [saved.get("config", {}).get(k) for k in differ]
         raise ValueError(

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 from acot.sim.perturb import Perturbation
 
 SIMULATORS = ("metaworld", "libero")
+METAWORLD_REPLAN = 5  # actions executed from each chunk in a Meta-World evaluation
 
 
 @dataclass(frozen=True)
@@ -71,12 +72,48 @@ def instruction(sim: str, task: str) -> str:
     return instructions(task)[0]
 
 
+def check_protocol(sim: str, protocol: str) -> tuple[str, int]:
+    """An evaluation protocol's name ("" = the simulator's default) -> (its name, its replan steps). Meta-World has
+    one protocol, named ""."""
+    if sim == "libero":
+        from acot.sim.libero_protocol import get_protocol
+
+        p = get_protocol(protocol)
+        return p.name, p.replan_steps
+    defaults(sim)
+    if protocol:
+        raise ValueError(f"protocol {protocol!r}: evaluation protocols are LIBERO's (acot, openpi); {sim} has one")
+    return "", METAWORLD_REPLAN
+
+
+def protocol_record(sim: str, protocol: str, tasks: tuple[str, ...], max_steps: int = 0, replan: int = 0) -> dict:
+    """What a report keeps of the episode protocol: its name, step limits, settle steps, replanning, seeding.
+    MAX_STEPS and REPLAN are a run's overrides (0: the protocol's)."""
+    name, default_replan = check_protocol(sim, protocol)
+    if sim == "libero":
+        from acot.sim.libero_protocol import SUITE_TASKS, get_protocol
+
+        suites = [s for s in SUITE_TASKS if any(t.split("/")[0] == s for t in tasks)]
+        return get_protocol(name).record(suites, max_steps, replan)
+    from acot.sim.metaworld import EVAL_SEED, MetaWorldEnv
+
+    return {"name": sim, "step_limits": {"every task": MetaWorldEnv.step_limit}, "max_steps_override": max_steps,
+            "steps_run": {"every task": max_steps or MetaWorldEnv.step_limit}, "settle_steps": 0,
+            "replan_steps": replan or default_replan, "protocol_replan_steps": default_replan,
+            "replan_source": "protocol" if not replan or replan == default_replan else "override",
+            "env_seed": f"none, episode k is configuration k % 50 of MT1 benchmark seed {EVAL_SEED}",
+            "initial_states": "MT1's evaluation configurations, unseen in training"}  # fmt: skip
+
+
 def make_env(sim: str, task: str, split: str, cameras: tuple[str, ...], image_size: int,
-             perturbation: Perturbation | None = None, render: bool = True):  # fmt: skip
+             perturbation: Perturbation | None = None, render: bool = True, protocol: str = "",
+             max_steps: int = 0):  # fmt: skip
+    """PROTOCOL and MAX_STEPS (an override of its step limit) apply to LIBERO; Meta-World has one protocol and its
+    rollout caps episodes itself."""
     if sim == "libero":
         from acot.sim.libero import LiberoEnv
 
-        return LiberoEnv(task, split, cameras, image_size, perturbation, render)
+        return LiberoEnv(task, split, cameras, image_size, perturbation, render, max_steps or None, protocol)
     defaults(sim)
     from acot.sim.metaworld import MetaWorldEnv
 
