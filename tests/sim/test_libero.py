@@ -1,5 +1,6 @@
 """LIBERO adapter. The first tests run everywhere; those marked `libero` need the [libero] extra (make test-libero)."""
 
+import json
 import sys
 
 import numpy as np
@@ -76,11 +77,101 @@ def test_env_renders_headless_with_openpi_conventions(env):
     axis_angle = lb.quat2axisangle(raw["robot0_eef_quat"])
     want = np.concatenate([raw["robot0_eef_pos"], axis_angle, raw["robot0_gripper_qpos"]])
     np.testing.assert_allclose(frame[STATE], want, rtol=1e-6)
-    assert env.elapsed == 0 and env.step_limit == 220  # settling steps do not count
+    assert env.elapsed == 0 and env.step_limit == 660  # the acot protocol's libero_spatial limit; settling is apart
     moved, ok = env.step(np.array([1.0, 0, 0, 0, 0, 0, -1]))
     assert not ok and env.elapsed == 1 and moved[STATE][0] > frame[STATE][0]  # +x action moves the hand +x
     with pytest.raises(ValueError, match="7 finite"):
         env.step(np.zeros(4))
+
+
+def _official_episodes(task: str, episodes: int, size: int) -> list[dict]:
+    """Episodes as the official clients start them (examples/libero/main.py of ACoT-VLA and openpi): LIBERO's env
+    made with its defaults (hard resets), seeded with 7 once, then per episode reset, initial state k, 10 no-op
+    steps. -> per episode: the observation after settling and the model's body positions (fixtures included)."""
+    from libero.libero import benchmark, get_libero_path
+    from libero.libero.envs import OffScreenRenderEnv
+
+    suite_name, index = task.split("/")
+    suite = benchmark.get_benchmark_dict()[suite_name]()
+    info, init = suite.get_task(int(index)), suite.get_task_init_states(int(index))
+    bddl = f"{get_libero_path('bddl_files')}/{info.problem_folder}/{info.bddl_file}"
+    official = OffScreenRenderEnv(bddl_file_name=bddl, camera_heights=size, camera_widths=size)
+    official.seed(7)
+    out = []
+    for k in range(episodes):
+        official.reset()
+        obs = official.set_init_state(init[k])
+        for _ in range(10):
+            obs, _, _, _ = official.step([0.0] * 6 + [-1.0])
+        out.append(
+            {
+                "obs": {name: np.copy(v) for name, v in obs.items()},
+                "body_pos": official.sim.model._model.body_pos.copy(),
+            }
+        )
+    official.close()
+    return out
+
+
+@libero
+def test_protocol_episodes_are_the_official_clients_episodes(env):
+    """Seed, initial state and settling against LIBERO driven as the official clients drive it: episode k of a
+    task equals theirs, in order or not, whatever else draws from numpy's global generator in between."""
+    want = _official_episodes("libero_spatial/0", 2, SIZE)
+    assert np.abs(want[0]["body_pos"] - want[1]["body_pos"]).max() > 1e-3  # the sequence moves the fixtures
+    env.perturbation = None
+    for k in (1, 0, 1):  # out of order (replayed from the seed), from the seed, in order
+        np.random.rand(17)
+        frame = env.reset(k)
+        np.testing.assert_array_equal(env.model.body_pos, want[k]["body_pos"])
+        for key in ("robot0_eef_pos", "robot0_gripper_qpos", "akita_black_bowl_1_pos", "plate_1_pos"):
+            np.testing.assert_allclose(env._obs[key], want[k]["obs"][key], atol=1e-9, err_msg=f"episode {k} {key}")
+        np.testing.assert_array_equal(frame[IMAGE], want[k]["obs"]["agentview_image"][::-1, ::-1])
+
+
+@libero
+def test_a_protocol_rollout_settles_first_and_seeds_with_7(env, monkeypatch):
+    """10 no-op steps before the policy's first call, the step limit the run was configured with (an override,
+    recorded), LIBERO's horizon counting the settle steps as in the official clients, and numpy seeded with 7."""
+    import inspect
+
+    from libero.libero.envs.env_wrapper import ControlEnv
+
+    from acot.eval.rollout import run_episode
+    from acot.sim.libero_protocol import PROTOCOLS
+
+    assert inspect.signature(ControlEnv.__init__).parameters["horizon"].default == PROTOCOLS["acot"].horizon == 1000
+    actions, seeds, first_call = [], [], []
+    step, seed = env.env.step, env.env.seed
+    monkeypatch.setattr(env.env, "step", lambda a: (actions.append(np.asarray(a, dtype=float)), step(a))[1])
+    monkeypatch.setattr(env.env, "seed", lambda s: (seeds.append(s), seed(s))[1])
+
+    class Zero:
+        def infer(self, frame):
+            first_call.append(first_call[0] if first_call else len(actions))
+            return {"actions": np.zeros((10, 7))}
+
+    env.perturbation = None
+    cfg = EvalConfig(sim="libero", tasks=("libero_spatial/0",), episodes=3, max_steps=7, image_size=SIZE)
+    assert cfg.protocol == "acot" and cfg.replan == 5 and env.step_limit == 660
+    for k in range(3):
+        actions.clear(), first_call.clear()
+        result = run_episode(env, Zero(), k, cfg, record=False)
+        assert result["step_limit"] == 7 and result["length"] == 7 and len(actions) == 10 + 7
+        assert first_call[0] == 10 and len(first_call) == 2  # replanned after 5 actions
+        np.testing.assert_array_equal(np.stack(actions[:10]), np.tile(lb.SETTLE_ACTION, (10, 1)))
+    assert seeds and set(seeds) == {7}
+    assert cfg.protocol_record()["steps_run"] == {"libero_spatial": 7}
+    assert EvalConfig(sim="libero", tasks=("libero_spatial/0",)).protocol_record()["steps_run"] == {
+        "libero_spatial": 660
+    }
+
+    monkeypatch.setattr(env.env.env, "horizon", 10 + 4)  # the horizon counts the settle steps
+    env.reset(0)
+    for _ in range(4):
+        env.step(np.zeros(7))
+    with pytest.raises(ValueError, match="terminated episode"):
+        env.step(np.zeros(7))
 
 
 @libero
@@ -157,4 +248,7 @@ def test_rollout_runs_on_libero(tmp_path):
                      image_size=SIZE)  # fmt: skip
     out = evaluate(Still(), cfg, tmp_path / "eval", progress=False)
     assert out["summary"]["overall"]["success_rate"] == 0 and out["episodes"][0]["length"] == 12
-    assert (tmp_path / "eval" / "report.md").is_file()
+    saved = json.loads((tmp_path / "eval" / "results.json").read_text())
+    assert saved["config"]["protocol"] == "acot" and saved["episodes"][0]["step_limit"] == 12
+    assert saved["protocol"]["step_limits"] == {"libero_spatial": 660} and saved["protocol"]["max_steps_override"] == 12
+    assert "Protocol acot" in (tmp_path / "eval" / "report.md").read_text()
