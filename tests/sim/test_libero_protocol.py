@@ -138,3 +138,24 @@ def test_meta_world_configs_keep_their_episode_keys():
     assert cfg.protocol == "" and cfg.replan == 5 and "protocol" not in episode_keys(cfg)
     rec = cfg.protocol_record()
     assert (rec["name"], rec["settle_steps"], rec["steps_run"]) == ("metaworld", 0, {"every task": 200})
+
+
+def test_saved_results_from_before_the_protocol_field(tmp_path):
+    """A Meta-World results.json without a protocol is still reused; a LIBERO one is another protocol's episodes
+    (an error naming it), never mixed in."""
+    import dataclasses
+    import json
+
+    from acot.eval.rollout import evaluate_cached
+
+    for cfg in (EvalConfig(tasks=("reach-v3",), episodes=1), EvalConfig(sim="libero", tasks=("libero_goal/0",))):
+        folder = tmp_path / cfg.sim
+        folder.mkdir()
+        saved = json.loads(json.dumps({"config": dataclasses.asdict(cfg), "summary": {}, "episodes": []}))
+        del saved["config"]["protocol"]
+        (folder / "results.json").write_text(json.dumps(saved))
+        if cfg.sim == "metaworld":
+            assert evaluate_cached("unused", cfg, folder, progress=False) == saved
+        else:
+            with pytest.raises(ValueError, match=r"other \['protocol'\]"):
+                evaluate_cached("unused", cfg, folder, progress=False)
