@@ -95,13 +95,13 @@ def protocol_record(sim: str, protocol: str, tasks: tuple[str, ...], max_steps: 
 
         suites = [s for s in SUITE_TASKS if any(t.split("/")[0] == s for t in tasks)]
         return get_protocol(name).record(suites, max_steps, replan)
-    from acot.sim.metaworld import EVAL_SEED, MetaWorldEnv
+    from acot.sim.metaworld import SPLIT_SEEDS, MetaWorldEnv
 
     return {"name": sim, "step_limits": {"every task": MetaWorldEnv.step_limit}, "max_steps_override": max_steps,
             "steps_run": {"every task": max_steps or MetaWorldEnv.step_limit}, "settle_steps": 0,
             "replan_steps": replan or default_replan, "protocol_replan_steps": default_replan,
             "replan_source": "protocol" if not replan or replan == default_replan else "override",
-            "env_seed": f"none, episode k is configuration k % 50 of MT1 benchmark seed {EVAL_SEED}",
+            "env_seed": f"none, episode k is configuration k % 50 of MT1 benchmark seed {SPLIT_SEEDS['eval']}",
             "initial_states": "MT1's evaluation configurations, unseen in training"}  # fmt: skip
 
 
