@@ -155,12 +155,13 @@ Protocol = Literal["default", "acot", "openpi"]
 
 
 def _eval_config(sim, tasks, episodes, replan, max_steps, workers, perturb, seed, videos, image_size, compile=False,
-                 protocol: Protocol = "default"):  # fmt: skip
+                 protocol: Protocol = "default", repack: dict[str, str] | None = None):  # fmt: skip
     from acot.eval.rollout import EvalConfig
 
     return EvalConfig(tasks=tasks, episodes=episodes, replan=replan, max_steps=max_steps, workers=workers,
                       perturb=perturb, seed=seed, videos=videos, image_size=image_size, sim=sim,
-                      compile=compile, protocol="" if protocol == "default" else protocol)  # fmt: skip
+                      compile=compile, protocol="" if protocol == "default" else protocol,
+                      repack=repack or {})  # fmt: skip
 
 
 def evaluate(
@@ -178,6 +179,7 @@ def evaluate(
     videos: int = 1,
     image_size: int = 0,
     compile: bool = False,
+    repack: dict[str, str] | None = None,
 ) -> None:
     """Roll POLICY (a checkpoint folder, or ws://host:port of `acot serve`) out; prints success per task with
     95% CIs and writes OUT (default: POLICY/eval or runs/eval) with report.md, results.json, videos, plots.
@@ -189,12 +191,14 @@ def evaluate(
     200 steps, 112 px; LIBERO: replan 5, the protocol's suite limit, 224 px); an override is named in the report.
     --perturb DIM[:LEVEL] applies one robustness dimension (camera robot language light background noise
     layout; level 1-3). --compile runs a checkpoint's model compiled (torch.compile, compiled once per worker
-    before its first episode)."""
+    before its first episode). --repack SIM_KEY FRAME_KEY ... renames the simulator's keys to the ones the policy
+    was trained on, e.g. for physical-intelligence/libero's: --repack observation.images.image image
+    observation.images.wrist_image wrist_image observation.state state."""
     from acot.eval.report import success_table
     from acot.eval.rollout import evaluate as run_eval
 
     cfg = _eval_config(sim, tasks, episodes, replan, max_steps, workers, perturb, seed, videos, image_size, compile,
-                       protocol)  # fmt: skip
+                       protocol, repack)  # fmt: skip
     folder = out or (f"{policy.rstrip('/')}/eval" if "://" not in policy else "runs/eval")
     result = run_eval(policy, cfg, folder)
     print(success_table(result["summary"]))
@@ -214,13 +218,15 @@ def robustness(
     workers: int = 2,
     seed: int = 0,
     image_size: int = 0,
+    repack: dict[str, str] | None = None,
 ) -> None:
     """All seven perturbation dimensions at LEVEL, printed as the paper's LIBERO-Plus table (resumable).
-    --protocol, --replan and --max-steps as for `acot eval`."""
+    --protocol, --replan, --max-steps and --repack as for `acot eval`."""
     from acot.eval.robustness import robustness as run_robustness
     from acot.eval.robustness import robustness_table
 
-    cfg = _eval_config(sim, tasks, episodes, replan, max_steps, workers, "", seed, 0, image_size, False, protocol)
+    cfg = _eval_config(sim, tasks, episodes, replan, max_steps, workers, "", seed, 0, image_size, False, protocol,
+                       repack)  # fmt: skip
     folder = out or (f"{policy.rstrip('/')}/robustness" if "://" not in policy else "runs/robustness")
     print(robustness_table({policy: run_robustness(policy, cfg, folder, level)}))
 

@@ -106,3 +106,23 @@ def test_robustness_table_covers_seven_dimensions_and_resumes(tmp_path):
     assert robustness(Frozen(), cfg, tmp_path, level=1, progress=False)["camera"] == 1.0  # read back, not rerun
     table = robustness_table({"frozen": rates})
     assert table.splitlines()[0].split("|")[2].strip() == "Clean" and "| frozen | 0.0 |" in table
+
+
+def test_repack_renames_the_simulator_keys_the_policy_reads(tmp_path):
+    """A policy trained on a dataset that names the cameras and state otherwise gets them under its own keys."""
+    seen = []
+
+    class Renamed:
+        metadata = {"reference_shift": 2}
+
+        def infer(self, frame):
+            seen.append(sorted(frame))
+            return {"actions": np.zeros((5, 4), np.float32)}
+
+    repack = {"observation.images.corner2": "image", "observation.state": "state"}
+    cfg = EvalConfig(tasks=("reach-v3",), episodes=1, max_steps=6, videos=1, image_size=32, repack=repack)
+    evaluate(Renamed(), cfg, tmp_path / "eval", progress=False)
+    assert seen and all(keys == ["image", "observation.images.gripperPOV", "prompt", "state"] for keys in seen)
+    bad = EvalConfig(tasks=("reach-v3",), episodes=1, max_steps=6, videos=0, image_size=32, repack={"image": "x"})
+    with pytest.raises(ValueError, match=r"--repack renames \['image'\], which the metaworld frames lack"):
+        evaluate(Renamed(), bad, None, progress=False)

@@ -11,7 +11,7 @@ from __future__ import annotations
 import json
 import multiprocessing as mp
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -47,6 +47,9 @@ class EvalConfig:
     # LIBERO: the official client whose episodes to run (sim/libero_protocol.py): "acot" (the default: the paper's
     # numbers) or "openpi"; Meta-World has one protocol ("")
     protocol: str = ""
+    # simulator key -> the policy's frame key, for a policy trained on a dataset that names them otherwise (e.g.
+    # physical-intelligence/libero's "image", "wrist_image", "state" for the LIBERO adapter's LeRobot keys)
+    repack: dict[str, str] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         if self.episodes <= 0 or self.replan < 0 or self.max_steps < 0 or self.workers <= 0:
@@ -85,11 +88,14 @@ def run_episode(env, policy: Policy, episode: int, cfg: EvalConfig, record: bool
         policy.reset(cfg.seed * 100_003 + episode)
     broker = ChunkBroker(policy, cfg.replan)
     frame = env.reset(episode)
+    missing = sorted(set(cfg.repack) - set(frame))
+    if missing:
+        raise ValueError(f"--repack renames {missing}, which the {cfg.sim} frames lack; their keys: {sorted(frame)}")
     success, latency, executed, chunks, video = False, [], [], [], []
     limit = cfg.max_steps or env.step_limit
     while env.elapsed < limit and not success:
         start = time.perf_counter()
-        action, reply = broker.act(frame)
+        action, reply = broker.act({cfg.repack.get(k, k): v for k, v in frame.items()} if cfg.repack else frame)
         if reply is not None:
             latency.append((time.perf_counter() - start) * 1000)
             if record:
