@@ -18,7 +18,7 @@ Key layouts handled (one loader, rules applied in order):
                          with "/" (scripts/convert_official_acot.py writes it from an orbax checkpoint):
                          PaliGemma/{img,llm}/..., coarse_* (EAR), action_* / time_mlp_* (head), the AGP and IAR
                          modules by their own names; its scanned layers are unstacked and its einsum / LinearGeneral
-                         kernels reshaped onto this project's names (`official_acot`, see `official_plan`)
+                         kernels reshaped onto this project's names (`official_acot`, see acot.models.jax_tree)
 
 Two properties of real sources need care:
   - PaliGemma ties its token embedding to `lm_head`. Writers that deduplicate shared tensors
@@ -38,129 +38,28 @@ ACoT-only modules (IAR, AGP) start fresh; the EAR's action_in_proj, which also e
 
 from __future__ import annotations
 
-import functools
 import json
 import re
-from collections.abc import Callable
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
-from safetensors import safe_open
 
+from acot.models.jax_tree import official_state
+from acot.models.weight_io import (  # noqa: F401  (re-exported: the loader's public names)
+    ACOT_ONLY,
+    HEAD_PARTS,
+    TOKEN_EMBEDDING,
+    LoadReport,
+    Source,
+    WeightsError,
+    check_float,
+    read_source,
+    read_tensors,
+)
 
-class WeightsError(ValueError):
-    pass
-
-
-# Modules that never exist in a pi0.5 or PaliGemma source: they start from their own initialization.
-ACOT_ONLY = ("iar.", "agp.")
-HEAD_PARTS = ("action_in_proj", "action_out_proj", "time_mlp_in", "time_mlp_out", "state_proj",
-              "action_time_mlp_in", "action_time_mlp_out")  # fmt: skip
 IGNORED = (re.compile(r"(^|\.)lm_head\."), re.compile(r"gemma_expert\.model\.embed_tokens\."))
-# The VLM's token table: the one tensor that may come from a tied lm_head, and the one whose tail may be dropped.
-TOKEN_EMBEDDING = "backbone.paligemma.language_model.embed_tokens.weight"
 # The VLM's lm_head in each layout (after LeRobot's `model.` prefix is removed): PaliGemma ties it to the table.
 VLM_LM_HEADS = ("paligemma_with_expert.paligemma.lm_head.weight", "lm_head.weight", "language_model.lm_head.weight")
-
-
-@dataclass
-class LoadReport:
-    source: str
-    layout: str
-    loaded: list[str] = field(default_factory=list)
-    initialized: list[str] = field(default_factory=list)  # fresh by design (ACoT-only, or absent from a VLM source)
-    copied: dict[str, str] = field(default_factory=dict)  # target <- source name (EAR from the pi0.5 expert)
-    tied: dict[str, str] = field(default_factory=dict)  # target <- the stored tensor it is tied to (lm_head)
-    truncated: dict[str, str] = field(default_factory=dict)  # target: "source rows -> model rows"
-    notes: list[str] = field(default_factory=list)  # what the source's config.json says about the load
-    missing: list[str] = field(default_factory=list)
-    unexpected: list[str] = field(default_factory=list)
-    mismatched: list[str] = field(default_factory=list)  # "name: source shape vs model shape"
-
-    def summary(self) -> str:
-        counts = (f"{len(self.loaded)} tensors loaded ({len(self.copied)} copied into the EAR, {len(self.tied)} "
-                  f"tied, {len(self.truncated)} truncated), {len(self.initialized)} newly initialized, "
-                  f"{len(self.missing)} missing, {len(self.unexpected)} unexpected, "
-                  f"{len(self.mismatched)} mismatched")  # fmt: skip
-        lines = [f"{self.source} ({self.layout}): {counts}"]
-        lines += [f"  tied: {name} <- {src}" for name, src in self.tied.items()]
-        lines += [f"  truncated: {name}: {rows}" for name, rows in self.truncated.items()]
-        lines += [f"  note: {note}" for note in self.notes]
-        for name, items in (("missing", self.missing), ("mismatched", self.mismatched),
-                            ("unexpected", self.unexpected)):  # fmt: skip
-            if items:
-                lines.append(f"  {name}: {', '.join(items[:8])}{' ...' if len(items) > 8 else ''}")
-        return "\n".join(lines)
-
-    def to_json(self) -> dict:
-        return {k: v for k, v in self.__dict__.items()}
-
-
-# ------------------------------------------------------------------------------------------------ reading
-@dataclass
-class Source:
-    """A source's stored tensors, the file each came from (for errors), and the names its writer deduplicated."""
-
-    tensors: dict[str, torch.Tensor]
-    files: dict[str, Path]
-    aliases: dict[str, str]  # a name the file does not store -> the stored tensor it shares memory with
-
-
-def _safetensors_files(path: Path) -> list[Path]:
-    if path.is_file():
-        return [path]
-    index = path / "model.safetensors.index.json"
-    if index.is_file():
-        try:
-            weight_map = json.loads(index.read_text())["weight_map"]
-        except (json.JSONDecodeError, KeyError, TypeError) as exc:
-            raise WeightsError(f"{index}: malformed shard index ({exc!r})") from None
-        if not isinstance(weight_map, dict):
-            raise WeightsError(f"{index}: malformed shard index (weight_map is not a mapping of names to files)")
-        shards = sorted(set(weight_map.values()))
-        missing = [s for s in shards if not (path / s).is_file()]
-        if missing:
-            raise WeightsError(f"{index}: shards {missing} are missing")
-        return [path / s for s in shards]
-    for name in ("ema.safetensors", "model.safetensors"):
-        if (path / name).is_file():
-            return [path / name]
-    found = sorted(path.glob("*.safetensors"))
-    if not found:
-        raise WeightsError(f"{path}: no safetensors weights found")
-    return found
-
-
-def _aliases(metadata: dict[str, str], stored: set[str]) -> dict[str, str]:
-    """save_model / save_torch_state_dict drop all but one name of tensors sharing memory and record each dropped
-    name as a metadata entry `dropped -> kept`; other metadata (e.g. `format: pt`) names no stored tensor."""
-    return {k: v for k, v in metadata.items() if k not in stored and v in stored}
-
-
-def read_source(path: str | Path) -> Source:
-    """Every tensor of a file, a sharded folder or a folder's weights file. Corrupt files are a WeightsError
-    naming the file. The files are only read (get_tensor gives tensors of their own, not views of the file)."""
-    path = Path(path)
-    if not path.exists():
-        raise WeightsError(f"{path}: not found")
-    source = Source({}, {}, {})
-    for file in _safetensors_files(path):
-        try:
-            with safe_open(str(file), framework="pt") as f:
-                keys = set(f.keys())
-                source.aliases |= _aliases(f.metadata() or {}, keys)
-                for key in keys:
-                    source.tensors[key] = f.get_tensor(key)
-                    source.files[key] = file
-        except Exception as exc:  # safetensors raises its own error types for corrupt headers and truncated data
-            raise WeightsError(f"{file}: cannot read safetensors ({exc})") from None
-    return source
-
-
-def read_tensors(path: str | Path) -> dict[str, torch.Tensor]:
-    """The stored tensors only (no aliases): for callers that just want a source's state dict."""
-    return read_source(path).tensors
 
 
 def detect_layout(keys) -> str:
@@ -263,11 +162,6 @@ def copy_expert_into_ear(own: dict, origin: dict[str, str], report: LoadReport) 
 
 
 # ------------------------------------------------------------------------------------------------ fitting
-def check_float(name: str, tensor: torch.Tensor, target: torch.Tensor, key: str, file: Path) -> None:
-    """Casting integers (a quantized table, say) into float parameters would load nonsense without a sound."""
-    if target.is_floating_point() and not tensor.is_floating_point():
-        raise WeightsError(f"{file}: {key} is {tensor.dtype}, but {name} needs floating-point values (a quantized "
-                           "checkpoint? dequantize it first)")  # fmt: skip
 
 
 def leading_rows(name: str, tensor: torch.Tensor, target: torch.Tensor) -> torch.Tensor | None:
@@ -300,236 +194,6 @@ def fit_tensors(source: Source, origin: dict[str, str], own: dict, report: LoadR
         new_state[name] = tensor.to(target.dtype)
         report.loaded.append(name)
     return new_state
-
-
-# ------------------------------------------------------------------------------------------------ official ACoT
-# The official model's Gemma is one 3-expert mixture: no suffix = the VLM, `_1` = the coarse expert (EAR),
-# `_2` = the action expert (head); our stacks by the same index.
-OFFICIAL_STACKS = {"backbone.paligemma.language_model": "", "ear.denoiser.expert": "_1", "head.expert": "_2"}
-OFFICIAL_DENOISERS = {"ear.denoiser.": "coarse_", "head.": ""}  # coarse_action_in_proj, ... vs action_in_proj, ...
-OFFICIAL_VISION = "PaliGemma/img/Transformer/encoderblock/"
-# Every parameter name the official ACOT_VLA (any of its variants) has. A name outside these is unknown (a typo, a
-# LoRA weight, another model's tree): an error, never silently dropped. A known name the preset does not use (the
-# coarse expert, which the official code always builds, in an IAR-only model) is only reported as unexpected.
-KNOWN_OFFICIAL = re.compile("|".join([
-    r"PaliGemma/img/(embedding/(kernel|bias)|pos_embedding|head/(kernel|bias)|Transformer/encoder_norm/(scale|bias)"
-    r"|Transformer/encoderblock/(LayerNorm_[01]/(scale|bias)|MlpBlock_0/Dense_[01]/(kernel|bias)"
-    r"|MultiHeadDotProductAttention_0/(query|key|value|out)/(kernel|bias)))",
-    r"PaliGemma/llm/embedder/input_embedding",
-    r"PaliGemma/llm/layers/attn/(q_einsum|kv_einsum|attn_vec_einsum)(_[12])?/w",
-    r"PaliGemma/llm/layers/mlp(_[12])?/(gating_einsum|linear)",
-    r"PaliGemma/llm/(layers/pre_attention_norm|layers/pre_ffw_norm|final_norm)(_[12])?/(scale|Dense_0/(kernel|bias))",
-    r"(coarse_)?(action_in_proj|action_out_proj|time_mlp_in|time_mlp_out|action_time_mlp_in|action_time_mlp_out)"
-    r"/(kernel|bias)",
-    r"state_proj/(kernel|bias)",
-    r"(explicit_action_reasoner|implicit_action_reasoner_interact|action_reasoning_fusion)"
-    r"/(q_proj|kv_proj|fc_out|attn/(query|key|value|out))/(kernel|bias)",
-    r"action_reasoning_fusion/fc[123]/(kernel|bias)",
-    r"(explicit|implicit)_action_reason_proj/(kernel|bias)",
-    r"implicit_action_reasoner/(query_params/\d+|(q|k|v|out)_proj/\d+/(kernel|bias))",
-]))  # fmt: skip
-
-
-@dataclass
-class OfficialTensor:
-    """One tensor of the official tree: its shape there, and the model tensors cut from it (name, transform)."""
-
-    shape: tuple[int, ...]
-    targets: list[tuple[str, Callable[[torch.Tensor], torch.Tensor]]] = field(default_factory=list)
-
-
-def _transposed(w: torch.Tensor) -> torch.Tensor:
-    return w.T
-
-
-def _same(w: torch.Tensor) -> torch.Tensor:
-    return w
-
-
-def _layer(i: int, fn: Callable) -> Callable:
-    """Layer i of a scanned (stacked) official tensor, then fn."""
-    return lambda w: fn(w[i])
-
-
-def _official_linear(name: str, shape: tuple[int, ...], base: str) -> tuple[str, tuple[int, ...], Callable]:
-    """An nn.Linear tensor -> the flax Dense / nnx.Linear one: kernel "in out" (the transpose of weight), bias."""
-    if name.endswith(".weight"):
-        return f"{base}/kernel", (shape[1], shape[0]), _transposed
-    return f"{base}/bias", shape, _same
-
-
-def _official_gemma(rest: str, shape: tuple[int, ...], suffix: str, g) -> tuple[str, tuple[int, ...], Callable] | None:
-    """A tensor of one of our Gemma stacks (`rest` after the stack prefix) -> the official stacked tensor, with the
-    layer cut out and the einsum reshaped: q_einsum "L N D H", kv_einsum "L 2 K D H", attn_vec_einsum "L N H D",
-    gating_einsum "L 2 D F", linear "L F D", norms "L D" (scale) or Dense "L D 3D" (adaRMS)."""
-    llm = "PaliGemma/llm/"
-    n, k, h, depth = g.num_heads, g.num_kv_heads, g.head_dim, g.depth
-    if rest in ("norm.weight", "norm.dense.weight", "norm.dense.bias"):
-        leaf = {"norm.weight": "scale", "norm.dense.weight": "Dense_0/kernel", "norm.dense.bias": "Dense_0/bias"}[rest]
-        fn = _transposed if rest == "norm.dense.weight" else _same
-        return f"{llm}final_norm{suffix}/{leaf}", shape[::-1] if fn is _transposed else shape, fn
-    m = re.fullmatch(r"layers\.(\d+)\.(.+)", rest)
-    if m is None:
-        return None
-    i, part = int(m.group(1)), m.group(2)
-    pick = functools.partial(_layer, i)
-    if part == "self_attn.q_proj.weight":  # (N H, D) <- (N, D, H)
-        d = shape[1]
-        return (f"{llm}layers/attn/q_einsum{suffix}/w", (depth, n, d, h),
-                pick(lambda w: w.transpose(1, 2).reshape(n * h, d)))  # fmt: skip
-    if part in ("self_attn.k_proj.weight", "self_attn.v_proj.weight"):  # (K H, D) <- (2, K, D, H)
-        d, j = shape[1], 0 if part.startswith("self_attn.k") else 1
-        return (f"{llm}layers/attn/kv_einsum{suffix}/w", (depth, 2, k, d, h),
-                pick(lambda w: w[j].transpose(1, 2).reshape(k * h, d)))  # fmt: skip
-    if part == "self_attn.o_proj.weight":  # (D, N H) <- (N, H, D)
-        d = shape[0]
-        return f"{llm}layers/attn/attn_vec_einsum{suffix}/w", (depth, n, h, d), pick(lambda w: w.reshape(n * h, d).T)
-    if part in ("mlp.gate_proj.weight", "mlp.up_proj.weight"):  # (F, D) <- (2, D, F)
-        j = 0 if part.startswith("mlp.gate") else 1
-        return f"{llm}layers/mlp{suffix}/gating_einsum", (depth, 2, shape[1], shape[0]), pick(lambda w: w[j].T)
-    if part == "mlp.down_proj.weight":  # (D, F) <- (F, D)
-        return f"{llm}layers/mlp{suffix}/linear", (depth, shape[1], shape[0]), pick(_transposed)
-    m = re.fullmatch(r"(input_layernorm|post_attention_layernorm)\.(weight|dense\.weight|dense\.bias)", part)
-    if m is None:
-        return None
-    norm = {"input_layernorm": "pre_attention_norm", "post_attention_layernorm": "pre_ffw_norm"}[m.group(1)]
-    leaf = {"weight": "scale", "dense.weight": "Dense_0/kernel", "dense.bias": "Dense_0/bias"}[m.group(2)]
-    if m.group(2) == "dense.weight":
-        return f"{llm}layers/{norm}{suffix}/{leaf}", (depth, shape[1], shape[0]), pick(_transposed)
-    return f"{llm}layers/{norm}{suffix}/{leaf}", (depth, *shape), pick(_same)
-
-
-def _official_vision(rest: str, shape: tuple[int, ...], v) -> tuple[str, tuple[int, ...], Callable] | None:
-    """A tensor of transformers' SiglipVisionModel -> the official (big_vision) SigLIP tensor."""
-    fixed = {
-        "embeddings.patch_embedding.weight": ("PaliGemma/img/embedding/kernel", (shape[2:] + shape[1::-1]) if
-                                              len(shape) == 4 else shape, lambda w: w.permute(3, 2, 0, 1)),
-        "embeddings.patch_embedding.bias": ("PaliGemma/img/embedding/bias", shape, _same),
-        "embeddings.position_embedding.weight": ("PaliGemma/img/pos_embedding", (1, *shape), lambda w: w[0]),
-        "post_layernorm.weight": ("PaliGemma/img/Transformer/encoder_norm/scale", shape, _same),
-        "post_layernorm.bias": ("PaliGemma/img/Transformer/encoder_norm/bias", shape, _same),
-    }  # fmt: skip
-    if rest in fixed:
-        return fixed[rest]
-    m = re.fullmatch(r"encoder\.layers\.(\d+)\.(.+)\.(weight|bias)", rest)
-    if m is None:
-        return None
-    i, part, kind = int(m.group(1)), m.group(2), m.group(3)
-    depth, heads = v.depth, v.num_heads
-    pick = functools.partial(_layer, i)
-    if part in ("layer_norm1", "layer_norm2"):
-        leaf = "scale" if kind == "weight" else "bias"
-        return f"{OFFICIAL_VISION}LayerNorm_{0 if part == 'layer_norm1' else 1}/{leaf}", (depth, *shape), pick(_same)
-    if part in ("mlp.fc1", "mlp.fc2"):
-        base = f"{OFFICIAL_VISION}MlpBlock_0/Dense_{0 if part == 'mlp.fc1' else 1}"
-        if kind == "weight":
-            return f"{base}/kernel", (depth, shape[1], shape[0]), pick(_transposed)
-        return f"{base}/bias", (depth, *shape), pick(_same)
-    proj = {"self_attn.q_proj": "query", "self_attn.k_proj": "key", "self_attn.v_proj": "value",
-            "self_attn.out_proj": "out"}.get(part)  # fmt: skip
-    if proj is None:
-        return None
-    base = f"{OFFICIAL_VISION}MultiHeadDotProductAttention_0/{proj}"
-    name, off_shape, fn = _official_attention(kind, shape, heads, base, proj == "out")
-    return name, (depth, *off_shape), pick(fn)
-
-
-def _official_attention(kind: str, shape: tuple[int, ...], heads: int, base: str, out: bool):
-    """An attention projection (nn.Linear) -> flax's LinearGeneral: query / key / value kernel "in heads hd" and
-    bias "heads hd"; out kernel "heads hd out" and bias "out"."""
-    if kind == "bias":
-        return (f"{base}/bias", shape, _same) if out else (f"{base}/bias", (heads, shape[0] // heads),
-                                                            lambda w: w.reshape(-1))  # fmt: skip
-    o, i = shape
-    if out:
-        return f"{base}/kernel", (heads, i // heads, o), lambda w: w.reshape(i, o).T
-    return f"{base}/kernel", (i, heads, o // heads), lambda w: w.reshape(i, o).T
-
-
-def _official_source(name: str, shape: tuple[int, ...], cfg) -> tuple[str, tuple[int, ...], Callable] | None:
-    """Where one of our tensors comes from in the official tree: (official name, its shape there, transform)."""
-    if name == TOKEN_EMBEDDING:
-        return "PaliGemma/llm/embedder/input_embedding", shape, _same
-    for prefix, suffix in OFFICIAL_STACKS.items():
-        if name.startswith(prefix + "."):
-            g = {"": cfg.llm, "_1": cfg.ear_expert, "_2": cfg.head_expert}[suffix]
-            return _official_gemma(name.removeprefix(prefix + "."), shape, suffix, g)
-    if name.startswith("backbone.paligemma.vision_tower."):
-        return _official_vision(name.removeprefix("backbone.paligemma.vision_tower."), shape, cfg.vision)
-    if name.startswith("backbone.paligemma.multi_modal_projector.linear."):
-        return _official_linear(name, shape, "PaliGemma/img/head")
-    for prefix, official in OFFICIAL_DENOISERS.items():
-        m = re.fullmatch(re.escape(prefix) + r"(\w+)\.(weight|bias)", name)
-        if m and m.group(1) in HEAD_PARTS:
-            # The official pi0 variant has one state_proj, read by both experts' suffixes.
-            base = "state_proj" if m.group(1) == "state_proj" else official + m.group(1)
-            return _official_linear(name, shape, base)
-    m = re.fullmatch(r"iar\.query_params\.(\d+)", name)
-    if m:
-        return f"implicit_action_reasoner/query_params/{m.group(1)}", shape, _same
-    m = re.fullmatch(r"iar\.(q_proj|k_proj|v_proj|out_proj)\.(\d+)\.(weight|bias)", name)
-    if m:
-        return _official_linear(name, shape, f"implicit_action_reasoner/{m.group(1)}/{m.group(2)}")
-    if cfg.agp != "official":  # this project's residual AGP has no official counterpart
-        return None
-    m = re.fullmatch(r"agp\.(\w+)\.attn\.(query|key|value|out)\.(weight|bias)", name)
-    if m:
-        base = f"{m.group(1)}/attn/{m.group(2)}"
-        return _official_attention(m.group(3), shape, cfg.agp_num_heads, base, m.group(2) == "out")
-    m = re.fullmatch(r"agp\.(\w+)(?:\.(q_proj|kv_proj|fc_out|fc1|fc2|fc3))?\.(weight|bias)", name)
-    if m:
-        return _official_linear(name, shape, "/".join(p for p in m.groups()[:2] if p))
-    return None
-
-
-def official_plan(own: dict, cfg) -> tuple[dict[str, OfficialTensor], list[str]]:
-    """-> (official name -> its expected shape and the model tensors it fills, model names with no official
-    counterpart). Built from the model's own tensors, so every preset gets exactly the official names it needs."""
-    plan: dict[str, OfficialTensor] = {}
-    orphans = []
-    for name, tensor in own.items():
-        found = _official_source(name, tuple(tensor.shape), cfg)
-        if found is None:
-            orphans.append(name)
-            continue
-        official, shape, fn = found
-        entry = plan.setdefault(official, OfficialTensor(tuple(shape)))
-        if entry.shape != tuple(shape):  # two of our tensors disagree on the official geometry: a config bug
-            raise WeightsError(f"{official}: {name} implies shape {tuple(shape)}, another tensor {entry.shape}")
-        entry.targets.append((name, fn))
-    return plan, orphans
-
-
-def official_state(source: Source, model: torch.nn.Module, report: LoadReport) -> tuple[dict, list[str]]:
-    """The official tree -> the model's new state; -> (state, unknown official names). Missing official tensors,
-    wrong shapes and model tensors without an official counterpart go to the report."""
-    cfg = getattr(model, "cfg", None)
-    if cfg is None:
-        raise WeightsError("an official ACoT-VLA tree loads into an ACoTPolicy (its config gives the geometry)")
-    own = model.state_dict()
-    plan, orphans = official_plan(own, cfg)
-    stored = {key: key for key in source.tensors}
-    if stored and all(key.endswith("/value") for key in stored):  # saved from an nnx.State (openpi's save_state)
-        stored = {key.removesuffix("/value"): key for key in stored}
-    unknown = sorted(key for key in stored if key not in plan and not KNOWN_OFFICIAL.fullmatch(key))
-    report.unexpected += sorted(key for key in stored if key not in plan)
-    new_state = {}
-    for official, entry in plan.items():
-        if official not in stored:
-            more = f" and {len(entry.targets) - 1} more" if len(entry.targets) > 1 else ""
-            report.missing.append(f"{official} (for {entry.targets[0][0]}{more})")
-            continue
-        key = stored[official]
-        tensor = source.tensors[key]
-        check_float(entry.targets[0][0], tensor, own[entry.targets[0][0]], key, source.files[key])
-        if tuple(tensor.shape) != entry.shape:
-            report.mismatched.append(f"{official}: {tuple(tensor.shape)} vs {entry.shape} (for {entry.targets[0][0]})")
-            continue
-        for name, fn in entry.targets:
-            new_state[name] = fn(tensor).to(own[name].dtype).contiguous()
-            report.loaded.append(name)
-    report.missing += [f"{name} (no official counterpart)" for name in orphans]
-    return new_state, unknown
 
 
 # ------------------------------------------------------------------------------------------------ loading
