@@ -18,7 +18,7 @@ inside the side venv, where the official `ACOT_VLA` is built at the fixture geom
     meta.json            our ModelConfig dict, the overrides of make_config("acot", "tiny"), the official commit,
                          jax / flax versions
 
-With --check-convert it also saves the params as an orbax checkpoint and checks that scripts/convert_official_acot.py
+With --check-convert it also saves the params as an orbax checkpoint and checks that scripts/convert_jax_checkpoint.py
 turns it back into the same tensors.
 
 Run with the project's python:  .venv/bin/python scripts/official_acot_golden.py [--official PATH] [--venv DIR]
@@ -150,7 +150,7 @@ def outer(args: argparse.Namespace) -> None:
         sidevenv.run_inner(python, __file__, out, meta, side_env(official_src), *orbax)
         if args.check_convert:
             converted = Path(tmp) / "converted.safetensors"
-            subprocess.run([str(python), str(Path(__file__).with_name("convert_official_acot.py")),
+            subprocess.run([str(python), str(Path(__file__).with_name("convert_jax_checkpoint.py")),
                             str(Path(tmp) / "params"), str(converted), "--inner"], check=True,
                            env=side_env(official_src))  # fmt: skip
             check_same_tensors(out / "params.safetensors", converted)
@@ -432,7 +432,7 @@ def main() -> None:
     parser = sidevenv.arguments(__doc__, DEFAULT_VENV, DEFAULT_OUT)
     parser.add_argument("--official", default=DEFAULT_OFFICIAL, help="official ACoT-VLA checkout or bare git dir")
     parser.add_argument("--check-convert", action="store_true", help="also round-trip the params through orbax and "
-                        "scripts/convert_official_acot.py")  # fmt: skip
+                        "scripts/convert_jax_checkpoint.py")  # fmt: skip
     parser.add_argument("--orbax", default="", help=argparse.SUPPRESS)
     args = parser.parse_args()
     (inner if args.inner else outer)(args)

@@ -1,5 +1,5 @@
 """Shared by the scripts that run other people's code in a side venv (openpi_golden.py, official_acot_golden.py,
-lerobot_golden.py, convert_official_acot.py): no side venv of its own; standard library only, since both sides
+lerobot_golden.py, convert_jax_checkpoint.py): no side venv of its own; standard library only, since both sides
 import it.
 
 Each golden script runs twice, from one command line (`arguments`). The outer run, with the project's python,

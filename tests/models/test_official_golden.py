@@ -2,7 +2,7 @@
 
 tests/fixtures/official_acot_tiny/ was written by scripts/official_acot_golden.py: the official `ACOT_VLA` (pi05,
 explicit + implicit reasoners, downsample extractor) built in a side venv at a tiny geometry with random weights,
-its param tree flattened with "/" as `scripts/convert_official_acot.py` writes real checkpoints, and its outputs on
+its param tree flattened with "/" as `scripts/convert_jax_checkpoint.py` writes real checkpoints, and its outputs on
 fixed inputs (two samples, one without its wrist camera, padded prompts): the prefix K/V of every layer, Z_im, the
 AGP output, the EAR and head velocities and the loss of compute_loss at the noise / time it drew, and
 sample_actions with the noises it drew. The weights go through our own loader (layout `official_acot`).
@@ -167,9 +167,9 @@ def _write(tmp_path, tensors: dict) -> Path:
 
 
 def test_an_unknown_official_name_is_an_error(official_tensors, acot_model, tmp_path):
-    name = "PaliGemma/llm/layers/attn/q_einsum_1/lora_a"
+    name = "PaliGemma/llm/layers/attn/o_einsum_1/w"
     file = _write(tmp_path, official_tensors | {name: torch.zeros(6, 4, 24, 2)})
-    with pytest.raises(WeightsError, match=f"unknown official names: {name}"):
+    with pytest.raises(WeightsError, match=f"unknown names in the official_acot tree: {name}"):
         load_pretrained(acot_model, file)
     report = load_pretrained(acot_model, file, strict=False)  # the dry run (acot load-report) lists it
     assert report.unexpected == [name] and not report.missing
@@ -233,6 +233,5 @@ def test_single_reasoner_checkpoints_load_into_the_ablation_presets(preset, fixt
     )
 
 
-def test_a_jax_tree_without_the_coarse_expert_is_named():
-    with pytest.raises(WeightsError, match="convert_jax_model_to_pytorch"):
-        detect_layout(["PaliGemma/llm/layers/attn/q_einsum_1/w", "action_in_proj/kernel"])
+def test_a_jax_tree_without_the_coarse_expert_is_openpis():
+    assert detect_layout(["PaliGemma/llm/layers/attn/q_einsum_1/w", "action_in_proj/kernel"]) == "openpi_jax"

@@ -1,8 +1,16 @@
-"""Import flattened JAX param trees ("/"-joined flax paths, as scripts/convert_official_acot.py writes them).
+"""Import flattened JAX param trees ("/"-joined flax paths, as scripts/convert_jax_checkpoint.py writes them).
 
-The official ACoT-VLA tree (layout `official_acot`): PaliGemma/{img,llm}/..., coarse_* (EAR), action_* / time_mlp_*
-(head), the AGP and IAR modules by their own names. Its scanned layers are unstacked and its einsum / LinearGeneral
-kernels reshaped onto this project's names by a plan built from the model's own tensors (`official_plan`).
+Two trees, one plan:
+  official_acot  the official ACoT-VLA (AgibotTech/ACoT-VLA, flax nnx on openpi): PaliGemma/{img,llm}/..., a
+                 3-expert Gemma (VLM, EAR `_1`, head `_2`), coarse_* (EAR), action_* / time_mlp_* (head), the AGP
+                 and IAR modules by their own names.
+  openpi_jax     openpi's pi0 / pi0.5 (src/openpi/models/pi0.py): the same names with a 2-expert Gemma (VLM, action
+                 expert `_1`) and no coarse_*, AGP or IAR. Into an ACoT preset, the EAR and the action head both
+                 start from the action expert and the head's projections, as the official recipe's
+                 ACOTCheckpointWeightLoader does (action_* copied to coarse_action_*, each `_1` param cloned into
+                 `_2`); the IAR and the AGP start fresh.
+The plan is built from the model's own tensors (`official_plan`): scanned layers are unstacked and einsum /
+LinearGeneral kernels reshaped onto this project's names. LoRA factors are folded in first (acot.models.jax_lora).
 """
 
 from __future__ import annotations
@@ -14,7 +22,16 @@ from dataclasses import dataclass, field
 
 import torch
 
-from acot.models.weight_io import HEAD_PARTS, TOKEN_EMBEDDING, LoadReport, Source, WeightsError, check_float
+from acot.models.jax_lora import fold_lora
+from acot.models.weight_io import (
+    ACOT_ONLY,
+    HEAD_PARTS,
+    TOKEN_EMBEDDING,
+    LoadReport,
+    Source,
+    WeightsError,
+    check_float,
+)
 
 # ------------------------------------------------------------------------------------------------ official ACoT
 # The official model's Gemma is one 3-expert mixture: no suffix = the VLM, `_1` = the coarse expert (EAR),
@@ -41,6 +58,19 @@ KNOWN_OFFICIAL = re.compile("|".join([
     r"action_reasoning_fusion/fc[123]/(kernel|bias)",
     r"(explicit|implicit)_action_reason_proj/(kernel|bias)",
     r"implicit_action_reasoner/(query_params/\d+|(q|k|v|out)_proj/\d+/(kernel|bias))",
+]))  # fmt: skip
+# Every parameter name openpi's pi0 / pi0.5 (src/openpi/models/pi0.py) has, LoRA factors folded: the VLM without
+# suffix, the action expert `_1`, the head's projections without `coarse_`; nothing of the IAR or AGP.
+KNOWN_OPENPI = re.compile("|".join([
+    r"PaliGemma/img/(embedding/(kernel|bias)|pos_embedding|head/(kernel|bias)|Transformer/encoder_norm/(scale|bias)"
+    r"|Transformer/encoderblock/(LayerNorm_[01]/(scale|bias)|MlpBlock_0/Dense_[01]/(kernel|bias)"
+    r"|MultiHeadDotProductAttention_0/(query|key|value|out)/(kernel|bias)))",
+    r"PaliGemma/llm/embedder/input_embedding",
+    r"PaliGemma/llm/layers/attn/(q_einsum|kv_einsum|attn_vec_einsum)(_1)?/w",
+    r"PaliGemma/llm/layers/mlp(_1)?/(gating_einsum|linear)",
+    r"PaliGemma/llm/(layers/pre_attention_norm|layers/pre_ffw_norm|final_norm)(_1)?/(scale|Dense_0/(kernel|bias))",
+    r"(action_in_proj|action_out_proj|time_mlp_in|time_mlp_out|action_time_mlp_in|action_time_mlp_out|state_proj)"
+    r"/(kernel|bias)",
 ]))  # fmt: skip
 
 
@@ -214,33 +244,78 @@ def official_plan(own: dict, cfg) -> tuple[dict[str, OfficialTensor], list[str]]
     return plan, orphans
 
 
-def official_state(source: Source, model: torch.nn.Module, report: LoadReport) -> tuple[dict, list[str]]:
-    """The official tree -> the model's new state; -> (state, unknown official names). Missing official tensors,
-    wrong shapes and model tensors without an official counterpart go to the report."""
+def openpi_name(official: str) -> str | None:
+    """The official tree's name -> the openpi tree's, or None for the ACoT-only modules (IAR, AGP)."""
+    if official.startswith("PaliGemma/llm/"):
+        return re.sub(r"_2(?=/|$)", "_1", official)  # the head's expert `_2` and the EAR's `_1` both read `_1`
+    if official.startswith(("PaliGemma/img/", "state_proj/")):
+        return official
+    base = official.removeprefix("coarse_")
+    return base if base.split("/")[0] in HEAD_PARTS else None
+
+
+def openpi_plan(plan: dict[str, OfficialTensor], report: LoadReport) -> dict[str, OfficialTensor]:
+    """The official plan re-keyed by openpi's names: the EAR's tensors come from the action expert and the
+    action head's projections, as ACOTCheckpointWeightLoader starts them (report.copied); the IAR and AGP are fresh
+    (report.initialized)."""
+    merged: dict[str, OfficialTensor] = {}
+    for official, entry in plan.items():
+        name = openpi_name(official)
+        if name is None:
+            report.initialized += [target for target, _ in entry.targets]
+            continue
+        into = merged.setdefault(name, OfficialTensor(entry.shape))
+        if into.shape != entry.shape:
+            raise WeightsError(f"{name}: {entry.targets[0][0]} needs {entry.shape}, {into.targets[0][0]} {into.shape}: "
+                               "the EAR and the action head both start from the tree's one action expert, so their "
+                               "geometries must agree")  # fmt: skip
+        into.targets += entry.targets
+        report.copied |= {target: name for target, _ in entry.targets if target.startswith("ear.")}
+    return merged
+
+
+def without_nnx_value(source: Source) -> Source:
+    """openpi's save_state (an nnx.State) leaves a trailing /value on every name: removed."""
+    if not source.tensors or not all(key.endswith("/value") for key in source.tensors):
+        return source
+    rename = {key: key.removesuffix("/value") for key in source.tensors}
+    return Source({rename[k]: v for k, v in source.tensors.items()}, {rename[k]: v for k, v in source.files.items()},
+                  source.aliases, source.metadata)  # fmt: skip
+
+
+def jax_state(source: Source, model: torch.nn.Module, report: LoadReport) -> tuple[dict, list[str]]:
+    """A flattened JAX tree (report.layout: `official_acot` or `openpi_jax`) -> the model's new state; -> (state,
+    names the tree's model never has). LoRA factors are folded in first; missing tensors, wrong shapes and model
+    tensors without a counterpart go to the report."""
     cfg = getattr(model, "cfg", None)
     if cfg is None:
-        raise WeightsError("an official ACoT-VLA tree loads into an ACoTPolicy (its config gives the geometry)")
+        raise WeightsError(
+            f"a JAX param tree ({report.layout}) loads into an ACoTPolicy (its config gives the geometry)"
+        )
     own = model.state_dict()
+    source = fold_lora(without_nnx_value(source), report)
     plan, orphans = official_plan(own, cfg)
-    stored = {key: key for key in source.tensors}
-    if stored and all(key.endswith("/value") for key in stored):  # saved from an nnx.State (openpi's save_state)
-        stored = {key.removesuffix("/value"): key for key in stored}
-    unknown = sorted(key for key in stored if key not in plan and not KNOWN_OFFICIAL.fullmatch(key))
-    report.unexpected += sorted(key for key in stored if key not in plan)
+    known = KNOWN_OFFICIAL
+    if report.layout == "openpi_jax":
+        plan, known = openpi_plan(plan, report), KNOWN_OPENPI
+        report.initialized += [name for name in orphans if name.startswith(ACOT_ONLY)]
+        orphans = [name for name in orphans if not name.startswith(ACOT_ONLY)]
+    unknown = sorted(key for key in source.tensors if key not in plan and not known.fullmatch(key))
+    report.unexpected += sorted(key for key in source.tensors if key not in plan)
     new_state = {}
-    for official, entry in plan.items():
-        if official not in stored:
+    for key, entry in plan.items():
+        if key not in source.tensors:
             more = f" and {len(entry.targets) - 1} more" if len(entry.targets) > 1 else ""
-            report.missing.append(f"{official} (for {entry.targets[0][0]}{more})")
+            report.missing.append(f"{key} (for {entry.targets[0][0]}{more})")
             continue
-        key = stored[official]
         tensor = source.tensors[key]
         check_float(entry.targets[0][0], tensor, own[entry.targets[0][0]], key, source.files[key])
         if tuple(tensor.shape) != entry.shape:
-            report.mismatched.append(f"{official}: {tuple(tensor.shape)} vs {entry.shape} (for {entry.targets[0][0]})")
+            report.mismatched.append(f"{key}: {tuple(tensor.shape)} vs {entry.shape} (for {entry.targets[0][0]})")
             continue
         for name, fn in entry.targets:
             new_state[name] = fn(tensor).to(own[name].dtype).contiguous()
             report.loaded.append(name)
-    report.missing += [f"{name} (no official counterpart)" for name in orphans]
+    side = "official" if report.layout == "official_acot" else "openpi"
+    report.missing += [f"{name} (no {side} counterpart)" for name in orphans]
     return new_state, unknown

@@ -33,6 +33,7 @@ class LoadReport:
     copied: dict[str, str] = field(default_factory=dict)  # target <- source name (EAR from the pi0.5 expert)
     tied: dict[str, str] = field(default_factory=dict)  # target <- the stored tensor it is tied to (lm_head)
     truncated: dict[str, str] = field(default_factory=dict)  # target: "source rows -> model rows"
+    folded: dict[str, str] = field(default_factory=dict)  # source dense tensor: the LoRA product added to it
     notes: list[str] = field(default_factory=list)  # what the source's config.json says about the load
     missing: list[str] = field(default_factory=list)
     unexpected: list[str] = field(default_factory=list)
@@ -40,12 +41,14 @@ class LoadReport:
 
     def summary(self) -> str:
         counts = (f"{len(self.loaded)} tensors loaded ({len(self.copied)} copied into the EAR, {len(self.tied)} "
-                  f"tied, {len(self.truncated)} truncated), {len(self.initialized)} newly initialized, "
+                  f"tied, {len(self.truncated)} truncated, {len(self.folded)} with LoRA folded in), "
+                  f"{len(self.initialized)} newly initialized, "
                   f"{len(self.missing)} missing, {len(self.unexpected)} unexpected, "
                   f"{len(self.mismatched)} mismatched")  # fmt: skip
         lines = [f"{self.source} ({self.layout}): {counts}"]
         lines += [f"  tied: {name} <- {src}" for name, src in self.tied.items()]
         lines += [f"  truncated: {name}: {rows}" for name, rows in self.truncated.items()]
+        lines += [f"  folded: {name} += {how}" for name, how in self.folded.items()]
         lines += [f"  note: {note}" for note in self.notes]
         for name, items in (("missing", self.missing), ("mismatched", self.mismatched),
                             ("unexpected", self.unexpected)):  # fmt: skip
@@ -65,6 +68,7 @@ class Source:
     tensors: dict[str, torch.Tensor]
     files: dict[str, Path]
     aliases: dict[str, str]  # a name the file does not store -> the stored tensor it shares memory with
+    metadata: dict[str, str] = field(default_factory=dict)  # the files' safetensors metadata, merged
 
 
 def _safetensors_files(path: Path) -> list[Path]:
@@ -109,6 +113,7 @@ def read_source(path: str | Path) -> Source:
         try:
             with safe_open(str(file), framework="pt") as f:
                 keys = set(f.keys())
+                source.metadata |= f.metadata() or {}
                 source.aliases |= _aliases(f.metadata() or {}, keys)
                 for key in keys:
                     source.tensors[key] = f.get_tensor(key)

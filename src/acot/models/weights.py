@@ -14,11 +14,9 @@ Key layouts handled (one loader, rules applied in order):
     HF PaliGemma         model.{vision_tower,multi_modal_projector,language_model}.*   (transformers >= 4.52)
                          vision_tower.vision_model.* / language_model.model.*          (older saves)
     acot checkpoints     this project's names (a step folder: EMA weights)
-    official ACoT-VLA    the JAX param tree of the official code (AgibotTech/ACoT-VLA, flax nnx on openpi) flattened
-                         with "/" (scripts/convert_official_acot.py writes it from an orbax checkpoint):
-                         PaliGemma/{img,llm}/..., coarse_* (EAR), action_* / time_mlp_* (head), the AGP and IAR
-                         modules by their own names; its scanned layers are unstacked and its einsum / LinearGeneral
-                         kernels reshaped onto this project's names (`official_acot`, see acot.models.jax_tree)
+    JAX param trees      orbax `params` flattened with "/" (scripts/convert_jax_checkpoint.py writes them):
+                         the official ACoT-VLA's (`official_acot`: coarse_* and a 3-expert Gemma) and openpi's
+                         pi0 / pi0.5 (`openpi_jax`), LoRA factors folded in; see acot.models.jax_tree
 
 Two properties of real sources need care:
   - PaliGemma ties its token embedding to `lm_head`. Writers that deduplicate shared tensors
@@ -44,7 +42,7 @@ from pathlib import Path
 
 import torch
 
-from acot.models.jax_tree import official_state
+from acot.models.jax_tree import jax_state
 from acot.models.weight_io import (  # noqa: F401  (re-exported: the loader's public names)
     ACOT_ONLY,
     HEAD_PARTS,
@@ -67,9 +65,10 @@ def detect_layout(keys) -> str:
     if any("/" in k for k in keys):  # a flattened JAX param tree
         if any(k.startswith(("coarse_action_in_proj/", "PaliGemma/llm/layers/attn/q_einsum_2/")) for k in keys):
             return "official_acot"
-        raise WeightsError("a '/'-named (JAX) param tree without the official ACoT-VLA's coarse action expert: only "
-                           "official ACoT-VLA trees load directly; convert openpi JAX pi0 / pi0.5 checkpoints with "
-                           "openpi's convert_jax_model_to_pytorch.py first")  # fmt: skip
+        if any(k.startswith("PaliGemma/") for k in keys):
+            return "openpi_jax"
+        raise WeightsError("a '/'-named (JAX) param tree without PaliGemma/...: neither an official ACoT-VLA nor an "
+                           "openpi pi0 / pi0.5 tree")  # fmt: skip
     if any(k.startswith("model.paligemma_with_expert.") for k in keys):
         return "lerobot_pi05"
     if any(k.startswith("paligemma_with_expert.") for k in keys):
@@ -212,15 +211,15 @@ def load_pretrained(model: torch.nn.Module, path: str | Path, strict: bool = Tru
     report = LoadReport(str(path), layout, notes=notes)
     own = model.state_dict()
     unknown: list[str] = []
-    if layout == "official_acot":
-        new_state, unknown = official_state(source, model, report)
+    if layout in ("official_acot", "openpi_jax"):
+        new_state, unknown = jax_state(source, model, report)
     else:
         origin = match_names(source, layout, own, report)
         tie_token_embedding(source, layout, origin, report)
         copy_expert_into_ear(own, origin, report)
         new_state = fit_tensors(source, origin, own, report)
     if strict and (report.missing or report.mismatched or unknown):
-        extra = f"\n  unknown official names: {', '.join(unknown[:8])}{' ...' if len(unknown) > 8 else ''}"
+        extra = f"\n  unknown names in the {layout} tree: {', '.join(unknown[:8])}{' ...' if len(unknown) > 8 else ''}"
         raise WeightsError(f"cannot initialize from {path}:\n{report.summary()}{extra if unknown else ''}")
     # load_state_dict copies into the model's own parameters: the source tensors are never written.
     model.load_state_dict(new_state, strict=False)
