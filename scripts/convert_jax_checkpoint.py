@@ -11,7 +11,7 @@ and written as one safetensors file whose names are the param tree's paths joine
 (`openpi_jax`, `official_acot`) and unstacks / reshapes them on load:
 
     .venv/bin/python scripts/convert_jax_checkpoint.py CHECKPOINT/params pi05_base.safetensors
-    acot load-report acot pi05_base.safetensors --size paper
+    acot load-report --model acot pi05_base.safetensors --size paper
     acot train ... --init-from pi05_base.safetensors        (or: acot import ...)
 
 CHECKPOINT may be the step folder (with params/ inside) or its params/ folder. Tensors keep their stored dtype
