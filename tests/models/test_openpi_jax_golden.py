@@ -272,7 +272,9 @@ def test_the_layouts_of_jax_trees():
 # ------------------------------------------------------------------------------------------------ regeneration
 @pytest.mark.slow
 def test_the_golden_script_reproduces_the_fixtures(tmp_path):
-    """Reruns scripts/openpi_jax_golden.py (side venv, ~2 minutes) into tmp_path: the same tensors, bit for bit."""
+    """Reruns scripts/openpi_jax_golden.py (side venv, ~2 minutes) into tmp_path: the same params bit for bit, the
+    same outputs to fp32 rounding (XLA's CPU code may differ by machine: a rerun of official_acot_golden.py here
+    moved its outputs by up to 3e-6)."""
     script = Path(__file__).parents[2] / "scripts" / "openpi_jax_golden.py"
     subprocess.run([sys.executable, str(script), "--out", str(tmp_path)], check=True)
     for folder in (PI05, LORA, PI0):
@@ -280,4 +282,5 @@ def test_the_golden_script_reproduces_the_fixtures(tmp_path):
             ours, theirs = load_file(str(folder / name)), load_file(str(tmp_path / folder.name / name))
             assert sorted(ours) == sorted(theirs)
             for key in ours:
-                torch.testing.assert_close(theirs[key], ours[key], rtol=0, atol=0, msg=f"{folder.name}/{name}: {key}")
+                tol = {"rtol": 0, "atol": 0} if name == "params.safetensors" else TOL
+                torch.testing.assert_close(theirs[key], ours[key], **tol, msg=f"{folder.name}/{name}: {key}")
