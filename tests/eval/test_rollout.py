@@ -1,5 +1,6 @@
 """Evaluation harness: statistics on a scripted policy whose outcomes are known, and the report artifacts."""
 
+import dataclasses
 import json
 
 import av
@@ -113,7 +114,7 @@ def test_repack_renames_the_simulator_keys_the_policy_reads(tmp_path):
     seen = []
 
     class Renamed:
-        metadata = {"reference_shift": 2}
+        metadata = {"reference_shift": 2, "frame_keys": ["image", "state", "prompt"]}
 
         def infer(self, frame):
             seen.append(sorted(frame))
@@ -126,3 +127,6 @@ def test_repack_renames_the_simulator_keys_the_policy_reads(tmp_path):
     bad = EvalConfig(tasks=("reach-v3",), episodes=1, max_steps=6, videos=0, image_size=32, repack={"image": "x"})
     with pytest.raises(ValueError, match=r"--repack renames \['image'\], which the metaworld frames lack"):
         evaluate(Renamed(), bad, None, progress=False)
+    plain = dataclasses.replace(bad, repack={})
+    with pytest.raises(ValueError, match=r"the policy reads \['image', 'state'\], which the metaworld frames do not"):
+        evaluate(Renamed(), plain, None, progress=False)

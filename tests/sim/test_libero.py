@@ -252,3 +252,38 @@ def test_rollout_runs_on_libero(tmp_path):
     assert saved["config"]["protocol"] == "acot" and saved["episodes"][0]["step_limit"] == 12
     assert saved["protocol"]["step_limits"] == {"libero_spatial": 660} and saved["protocol"]["max_steps_override"] == 12
     assert "Protocol acot" in (tmp_path / "eval" / "report.md").read_text()
+
+
+@libero
+def test_a_policy_trained_on_openpi_libero_keys_evaluates_with_repack(tmp_path):
+    """README's paper block at the tiny size: physical-intelligence/libero names its features image, wrist_image,
+    state and actions; training maps them onto the model's cameras, evaluation renames the adapter's keys."""
+    from acot import cli
+    from acot.data.writer import LeRobotWriter
+
+    image = {"dtype": "image", "shape": [32, 32, 3], "names": ["height", "width", "channel"]}
+    features = {"image": image, "wrist_image": image, "state": {"dtype": "float32", "shape": [8], "names": None},
+                "actions": {"dtype": "float32", "shape": [7], "names": None}}  # fmt: skip
+    writer = LeRobotWriter(tmp_path / "libero", fps=10, features=features, video=False)
+    rng = np.random.default_rng(0)
+    for n in (12, 15):
+        frames = {"image": rng.integers(0, 255, (n, 32, 32, 3), dtype=np.uint8),
+                  "wrist_image": rng.integers(0, 255, (n, 32, 32, 3), dtype=np.uint8),
+                  "state": rng.normal(size=(n, 8)).astype(np.float32),
+                  "actions": rng.normal(size=(n, 7)).astype(np.float32)}  # fmt: skip
+        writer.add_episode(frames, task="put the bowl on the plate")
+    writer.finalize()
+    root, run = str(tmp_path / "libero"), str(tmp_path / "run")
+    cli.main(["stats", "--root", root, "--state-key", "state", "--action-key", "actions"])
+    cli.main(["train", "tiny", "--data.root", root, "--data.cameras", "base_0_rgb", "image", "wrist_0_rgb",
+              "wrist_image", "--data.state-key", "state", "--data.action-key", "actions", "--steps", "2",
+              "--batch-size", "2", "--save-every", "2", "--max-token-len", "160", "--out-dir", run])  # fmt: skip
+    out = str(tmp_path / "eval")
+    args = ["eval", run, "--sim", "libero", "--tasks", "libero_spatial/0", "--episodes", "1", "--max-steps", "6",
+            "--videos", "0", "--workers", "1", "--image-size", str(SIZE), "--out", out]  # fmt: skip
+    with pytest.raises(ValueError, match=r"the policy reads \['image', 'state', 'wrist_image'\]"):
+        cli.main(args)
+    cli.main([*args, "--repack", "observation.images.image", "image", "observation.images.wrist_image",
+              "wrist_image", "observation.state", "state"])  # fmt: skip
+    saved = json.loads((tmp_path / "eval" / "results.json").read_text())
+    assert saved["config"]["protocol"] == "acot" and saved["episodes"][0]["length"] == 6

@@ -91,6 +91,11 @@ def run_episode(env, policy: Policy, episode: int, cfg: EvalConfig, record: bool
     missing = sorted(set(cfg.repack) - set(frame))
     if missing:
         raise ValueError(f"--repack renames {missing}, which the {cfg.sim} frames lack; their keys: {sorted(frame)}")
+    wanted = getattr(policy, "metadata", {}).get("frame_keys")
+    unmet = sorted(set(wanted or ()) - {cfg.repack.get(k, k) for k in frame})
+    if unmet:
+        raise ValueError(f"the policy reads {unmet}, which the {cfg.sim} frames do not hold (their keys: "
+                         f"{sorted(frame)}): map them with --repack SIM_KEY FRAME_KEY ...")  # fmt: skip
     success, latency, executed, chunks, video = False, [], [], [], []
     limit = cfg.max_steps or env.step_limit
     while env.elapsed < limit and not success:
