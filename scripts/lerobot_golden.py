@@ -13,6 +13,15 @@ geometry and on the inputs of scripts/openpi_golden.py, and writes:
 
 Run with the project's python:  .venv/bin/python scripts/lerobot_golden.py [--venv DIR] [--python PY] [--out DIR]
 
+With --rtc it writes tests/fixtures/lerobot_pi05_rtc_tiny/ instead (meta.json, golden.safetensors): LeRobot's guided
+real-time chunking (policies/rtc, RTCProcessor) on the policy LeRobot's from_pretrained reads from
+lerobot_pi05_tiny/ (which must exist), on that fixture's inputs and sampling noise. For each case of RTC_CASES (a
+delay, an execution horizon, a guidance cap, a prefix schedule, a previous chunk of a given length and width, drawn
+from a seeded generator) `PI05Pytorch.sample_actions(..., inference_delay=, prev_chunk_left_over=,
+execution_horizon=)` -> `<case>.actions`; the first case also through `predict_action_chunk` (`<case>.policy_actions`)
+and with the RTC debug tracker on, whose per-step guidance weight, prefix weights, error and correction are kept
+(`<case>.steps.*`); and `RTCProcessor.get_prefix_weights` on a table of (delay, horizon, total, schedule).
+
 What LeRobot computes, on fixed inputs (its normalization and tokenizer processors are bypassed: it gets token ids
 with their mask, images and actions already in model space):
   * model level, `PI05Pytorch` (what the policy wraps): images in [-1, 1], per-sample image masks (sample 1 lacks
@@ -64,6 +73,18 @@ from openpi_golden import (  # noqa: E402
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_VENV = sidevenv.default_venv("ACOT_LEROBOT_VENV", "lerobot-venv")
 DEFAULT_OUT = ROOT / "tests" / "fixtures" / "lerobot_pi05_tiny"
+DEFAULT_RTC_OUT = ROOT / "tests" / "fixtures" / "lerobot_pi05_rtc_tiny"
+# name -> inference delay, execution horizon, max guidance weight, prefix schedule, previous chunk (steps, dims):
+# shorter and narrower than the chunk (10 x 8) where LeRobot zero-pads it, and horizons it caps at the remainder.
+RTC_CASES = {
+    "linear": dict(delay=3, horizon=8, max_weight=10.0, schedule="LINEAR", prev_steps=7, prev_dims=6),
+    "exp": dict(delay=2, horizon=10, max_weight=5.0, schedule="EXP", prev_steps=10, prev_dims=8),
+    "zeros": dict(delay=4, horizon=6, max_weight=10.0, schedule="ZEROS", prev_steps=8, prev_dims=8),
+    "ones": dict(delay=1, horizon=5, max_weight=2.0, schedule="ONES", prev_steps=9, prev_dims=7),
+    "delay0": dict(delay=0, horizon=10, max_weight=10.0, schedule="LINEAR", prev_steps=10, prev_dims=8),
+}
+PREFIX_WEIGHT_SHAPES = ((0, 5, 10), (3, 8, 10), (3, 3, 10), (5, 3, 10), (2, 12, 10), (0, 0, 4))  # delay, horizon, total
+PREFIX_WEIGHT_TABLE = [(*shape, s) for s in ("ZEROS", "ONES", "LINEAR", "EXP") for shape in PREFIX_WEIGHT_SHAPES]
 LEROBOT = "0.6.1"
 PACKAGES = ("lerobot", "torch", "transformers", "safetensors", "huggingface_hub", "numpy")
 
@@ -96,7 +117,23 @@ def outer(args: argparse.Namespace) -> None:
         fixture_config(), "pi05", fixture_overrides(), num_steps=NUM_STEPS, seed=SEED, batch=BATCH,
     )  # fmt: skip
     out = Path(args.out)
-    sidevenv.run_inner(python, __file__, out, meta, dict(os.environ, HF_HUB_OFFLINE="1", TRANSFORMERS_OFFLINE="1"))
+    env = dict(os.environ, HF_HUB_OFFLINE="1", TRANSFORMERS_OFFLINE="1")
+    if args.rtc:
+        out = DEFAULT_RTC_OUT if args.out == str(DEFAULT_OUT) else out
+        if not (DEFAULT_OUT / "model.safetensors").is_file():
+            raise SystemExit(f"--rtc reads the policy of {DEFAULT_OUT}: make it first (without --rtc)")
+        meta = {
+            "what": "LeRobot 0.6.1 guided RTC (RTCProcessor) on the PI05Policy of lerobot_pi05_tiny/; made by "
+            "scripts/lerobot_golden.py --rtc",
+            "weights_and_inputs": str(DEFAULT_OUT.relative_to(ROOT)),
+            "num_steps": NUM_STEPS,
+            "seed": SEED,
+            "cases": RTC_CASES,
+            "prefix_weight_table": PREFIX_WEIGHT_TABLE,
+        }
+        sidevenv.run_inner(python, __file__, out, meta, env, "--rtc")
+    else:
+        sidevenv.run_inner(python, __file__, out, meta, env)
     sidevenv.report(out, start)
 
 
@@ -216,11 +253,72 @@ def inner(args: argparse.Namespace) -> None:
     sidevenv.write_meta(out, meta)
 
 
+def inner_rtc(args: argparse.Namespace) -> None:
+    import importlib.metadata
+
+    import safetensors.torch
+    import torch
+    from lerobot.configs import RTCAttentionSchedule
+    from lerobot.policies.pi05.modeling_pi05 import PI05Policy
+    from lerobot.policies.rtc.configuration_rtc import RTCConfig
+    from lerobot.policies.rtc.modeling_rtc import RTCProcessor
+
+    torch.set_num_threads(1)
+    out = Path(args.out)
+    meta = sidevenv.read_meta(out)
+    source = ROOT / meta["weights_and_inputs"]
+    patch_lerobot(sidevenv.read_meta(source)["config"])
+    x = safetensors.torch.load_file(str(source / "golden.safetensors"))
+    policy = PI05Policy.from_pretrained(str(source), local_files_only=True).eval()
+    model, cfg = policy.model, sidevenv.read_meta(source)["config"]
+    keys = cfg["image_keys"]
+    images, masks = [x[f"images.{k}"] for k in keys], [x[f"image_masks.{k}"] for k in keys]
+    batch = {f"observation.images.{k}": x[f"pixels.{k}"] for k in keys}
+    batch |= {"observation.language.tokens": x["tokens"], "observation.language.attention_mask": x["token_mask"]}
+    gen = torch.Generator().manual_seed(SEED + 1)
+    golden = {}
+    for i, (name, case) in enumerate(meta["cases"].items()):
+        prev = torch.randn(x["sample_noise"].shape[0], case["prev_steps"], case["prev_dims"], generator=gen)
+        policy.config.rtc_config = RTCConfig(execution_horizon=case["horizon"], max_guidance_weight=case["max_weight"],
+                                             prefix_attention_schedule=RTCAttentionSchedule(case["schedule"]),
+                                             debug=i == 0)  # fmt: skip
+        policy.init_rtc_processor()
+        rtc = dict(inference_delay=case["delay"], prev_chunk_left_over=prev, execution_horizon=case["horizon"])
+        golden[f"{name}.prev_chunk"] = prev
+        noise = x["sample_noise"].clone()
+        golden[f"{name}.actions"] = model.sample_actions(images, masks, x["tokens"], x["token_mask"], noise=noise,
+                                                         num_steps=NUM_STEPS, **rtc)  # fmt: skip
+        if i == 0:
+            steps = sorted(policy.rtc_processor.get_all_debug_steps(), key=lambda s: -float(s.time))
+            if len(steps) != NUM_STEPS:
+                raise RuntimeError(f"the RTC tracker kept {len(steps)} steps, expected {NUM_STEPS}")
+            golden[f"{name}.steps.time"] = torch.tensor([float(s.time) for s in steps], dtype=torch.float64)
+            for field in ("guidance_weight", "weights", "err", "correction"):
+                golden[f"{name}.steps.{field}"] = torch.stack([torch.as_tensor(getattr(s, field)) for s in steps])
+            policy.config.rtc_config.debug = False
+            policy.init_rtc_processor()
+            policy.reset()
+            golden[f"{name}.policy_actions"] = policy.predict_action_chunk(batch, noise=x["sample_noise"].clone(),
+                                                                           **rtc)  # fmt: skip
+    processor = RTCProcessor(RTCConfig())
+    for j, (d, h, n, schedule) in enumerate(meta["prefix_weight_table"]):
+        processor.rtc_config.prefix_attention_schedule = RTCAttentionSchedule(schedule)
+        golden[f"prefix_weights.{j}"] = processor.get_prefix_weights(d, h, n)
+    tensors = {k: v.detach().contiguous() for k, v in golden.items()}
+    safetensors.torch.save_file(tensors, str(out / "golden.safetensors"))
+    meta |= {"versions": {p: importlib.metadata.version(p) for p in PACKAGES}, "python": sys.version.split()[0]}
+    sidevenv.write_meta(out, meta)
+
+
 def main() -> None:
     parser = sidevenv.arguments(__doc__, DEFAULT_VENV, DEFAULT_OUT)
     parser.add_argument("--python", default=None, help="Python >= 3.12 for a new side venv (default pyenv 3.12.1)")
+    parser.add_argument("--rtc", action="store_true", help="write lerobot_pi05_rtc_tiny/ (LeRobot's guided RTC)")
     args = parser.parse_args()
-    (inner if args.inner else outer)(args)
+    if args.inner:
+        (inner_rtc if args.rtc else inner)(args)
+    else:
+        outer(args)
 
 
 if __name__ == "__main__":

@@ -3,15 +3,22 @@
     policy.infer(frame) -> {"actions": "t a" float32, "coarse_actions": "t_ref a" (EAR models), "policy_timing"}
 
 A frame carries the dataset's keys (camera keys -> uint8 "h w c", the state key -> vector, "prompt" -> str);
-the returned actions are in the dataset's action space, ready to execute. `CheckpointPolicy` runs a trained
-checkpoint in this process with the same input/output transforms as training; the serving client offers the
-same `infer`, so a rollout runs unchanged against a remote policy server.
+the returned actions are in the dataset's action space, ready to execute. A frame may also carry "prev_actions"
+("t' a", t' <= the chunk's steps, in the same action space: the previous chunk's steps from this frame's on, not
+yet executed) with "inference_delay" (the control steps, at most t', that will run while this chunk is computed):
+the chunk is then sampled by guided real-time chunking (acot.models.rtc) to continue those steps.
+`AsyncChunkBroker` drives a policy so, requesting the next chunk while the current one executes.
+`CheckpointPolicy` runs a trained checkpoint in this process with the same input/output transforms as training;
+the serving client offers the same `infer`, so a rollout runs unchanged against a remote policy server.
 """
 
 from __future__ import annotations
 
+import concurrent.futures
 import threading
 import time
+from collections import deque
+from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 from typing import NamedTuple, Protocol
 
@@ -21,9 +28,10 @@ import torch
 from acot.config import ModelConfig
 from acot.data.dataset import collate_observations
 from acot.data.pipeline import InputTransform, OutputTransform
-from acot.data.transforms import Normalizer
+from acot.data.transforms import Normalizer, to_delta
 from acot.files import read_json
 from acot.models import ACoTPolicy
+from acot.models.rtc import RTCConfig, RTCRequest, resample
 from acot.training.checkpoint import CheckpointError, load_weights, resolve_policy_path, weights_file
 
 
@@ -33,13 +41,27 @@ class Policy(Protocol):
     def infer(self, frame: dict) -> dict: ...
 
 
+RTC_KEYS = ("prev_actions", "inference_delay")
+
+
+class RTCPrefix(NamedTuple):
+    """A request's previous chunk in the model's space: head steps "t' a_data" and, for the EAR, the same plan at
+    the reference's spacing "t'' a_data" (normalized with the reference statistics); the delay in head steps."""
+
+    actions: torch.Tensor
+    reference: torch.Tensor
+    delay: int
+
+
 class Prepared(NamedTuple):
-    """One request ready for a batch: the InputTransform sample, its noise "t a" / "t_ref a", the raw state."""
+    """One request ready for a batch: the InputTransform sample, its noise "t a" / "t_ref a", the raw state, and
+    its previous chunk for real-time chunking (None: sampled without)."""
 
     sample: dict
     noise: torch.Tensor
     ref_noise: torch.Tensor
     state: np.ndarray | None
+    rtc: RTCPrefix | None = None
 
 
 def load_checkpoint_parts(path: str | Path) -> tuple[ModelConfig, dict, Normalizer, dict]:
@@ -68,7 +90,11 @@ class CheckpointPolicy:
         num_steps: int | None = None,
         ref_num_steps: int | None = None,
         seed: int = 0,
+        rtc: RTCConfig | None = None,
     ):
+        """rtc: the real-time chunking settings of requests that carry prev_actions (acot.models.rtc; None: its
+        defaults)."""
+        self.rtc = RTCConfig() if rtc is None else rtc
         self.path = checkpoint = resolve_policy_path(checkpoint)  # a run folder means its latest step
         self.cfg, self.spec, self.normalizer, config = load_checkpoint_parts(checkpoint)
         self.device = torch.device(device)
@@ -101,22 +127,82 @@ class CheckpointPolicy:
         """One request's share of a batch: its model sample and its sampling noise. seed: this request's own noise
         stream (so its actions never depend on which other requests share its batch); None: the policy's stream."""
         sample = self.inputs(frame)
+        state = frame.get(self.spec["state_key"])
+        rtc = self._rtc_prefix(frame, state)
         m = self.cfg
         with self._noise_lock:  # a torch.Generator is not safe to draw from in two threads at once
             g = self.generator if seed is None else torch.Generator().manual_seed(seed)
             noise = torch.randn(m.head.horizon, m.action_dim, generator=g)
             ref_noise = torch.randn(m.reference.horizon, m.action_dim, generator=g)
-        return Prepared(sample, noise, ref_noise, frame.get(self.spec["state_key"]))
+        return Prepared(sample, noise, ref_noise, state, rtc)
+
+    def _rtc_prefix(self, frame: dict, state: np.ndarray | None) -> RTCPrefix | None:
+        """prev_actions / inference_delay (dataset action space) -> the model's space, as training's targets were
+        made: deltas against this frame's state, normalized; None when the frame carries neither."""
+        given = [k for k in RTC_KEYS if frame.get(k) is not None]
+        if not given:
+            return None
+        if len(given) == 1:
+            raise ValueError(f"{given[0]!r} needs {[k for k in RTC_KEYS if k not in given][0]!r} too")
+        prev = np.asarray(frame["prev_actions"], dtype=np.float64)
+        delay, adim, horizon = frame["inference_delay"], self.outputs.action_dim, self.cfg.head.horizon
+        if prev.ndim != 2 or not 1 <= prev.shape[0] <= horizon or prev.shape[1] != adim:
+            raise ValueError(f"'prev_actions' must be (t, {adim}) with 1 <= t <= {horizon}, got {prev.shape}")
+        if not np.isfinite(prev).all():
+            raise ValueError("'prev_actions' contains NaN or infinite values")
+        if isinstance(delay, bool | np.bool_) or not isinstance(delay, int | np.integer) or not 0 <= delay <= len(prev):
+            raise ValueError(f"'inference_delay' must be an integer in [0, {len(prev)}] (the steps of prev_actions), "
+                             f"got {delay!r:.40}")  # fmt: skip
+        ref = resample(torch.from_numpy(prev), self.cfg.head.shift, self.cfg.reference.shift).numpy()
+        out = self.outputs
+        keys = (out.action_key, out.normalizer.reference_key(out.action_key))
+        model_space = []
+        for chunk, key in zip((prev, ref), keys, strict=True):
+            if out.delta_mask is not None:
+                if state is None:
+                    raise ValueError("delta actions need the raw state to express 'prev_actions' as deltas")
+                chunk = to_delta(chunk, np.asarray(state, dtype=np.float64), out.delta_mask)
+            model_space.append(torch.from_numpy(out.normalizer.normalize(key, chunk)).float())
+        return RTCPrefix(*model_space, int(delay))
 
     @torch.no_grad()
     def sample(self, batch: list[Prepared]) -> list[dict]:
-        """Prepared requests -> their normalized chunks {"actions": "t a", "coarse_actions": "t_ref a" or None}, in
-        one `sample_actions` call. Each request brings its own noise, so its chunk is the one it gets alone."""
+        """Prepared requests -> their normalized chunks {"actions": "t a", "coarse_actions": "t_ref a" or None}.
+        Each request brings its own noise, so its chunk is the one it gets alone. Requests without a previous chunk
+        run as one `sample_actions` call, exactly as without real-time chunking; those with one as another (their
+        delays and remainder lengths may differ: the guidance is per sample)."""
+        guided = [i for i, p in enumerate(batch) if p.rtc is not None]
+        if not guided:
+            return self._sample(batch)
+        plain = [i for i, p in enumerate(batch) if p.rtc is None]
+        out: list[dict] = [{}] * len(batch)
+        for rows, rtc in ((plain, False), (guided, True)):
+            if rows:
+                for i, chunk in zip(rows, self._sample([batch[i] for i in rows], rtc), strict=True):
+                    out[i] = chunk
+        return out
+
+    def _rtc_request(self, batch: list[Prepared]) -> RTCRequest:
+        def stack(chunks: list[torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+            steps = max(len(c) for c in chunks)
+            padded = torch.zeros(len(chunks), max(steps, 1), chunks[0].shape[-1])
+            for i, c in enumerate(chunks):
+                padded[i, : len(c)] = c
+            return padded.to(self.device), torch.tensor([len(c) for c in chunks])
+
+        prev, lengths = stack([p.rtc.actions for p in batch])
+        ref, ref_lengths = stack([p.rtc.reference for p in batch])
+        return RTCRequest(prev, torch.tensor([p.rtc.delay for p in batch]), lengths, self.rtc, ref, ref_lengths)
+
+    def _sample(self, batch: list[Prepared], rtc: bool = False) -> list[dict]:
         obs = collate_observations([p.sample for p in batch]).to(self.device)
         noise = torch.stack([p.noise for p in batch]).to(self.device)
         ref_noise = torch.stack([p.ref_noise for p in batch]).to(self.device)
-        out = self.model.sample_actions(obs, noise=noise, ref_noise=ref_noise, num_steps=self.num_steps,
-                                        ref_num_steps=self.ref_num_steps)  # fmt: skip
+        kw = dict(noise=noise, ref_noise=ref_noise, num_steps=self.num_steps, ref_num_steps=self.ref_num_steps)
+        if rtc:  # eager, also where sample_actions was replaced by a compiled sampler (which takes no rtc)
+            out = ACoTPolicy.sample_actions(self.model, obs, **kw, rtc=self._rtc_request(batch))
+        else:
+            out = self.model.sample_actions(obs, **kw)
         actions, coarse = out["actions"].float().cpu().numpy(), out.get("coarse_actions")
         coarse = None if coarse is None else coarse.float().cpu().numpy()
         return [{"actions": a, "coarse_actions": None if coarse is None else coarse[i]} for i, a in enumerate(actions)]
@@ -174,4 +260,100 @@ class ChunkBroker:
             self._chunk, self._index = np.asarray(reply["actions"]), 0
         action = self._chunk[self._index]
         self._index += 1
+        return action, reply
+
+
+class AsyncChunkBroker:
+    """Executes chunks step by step while the next one is computed (asynchronous execution, Black et al. 2025).
+
+    act(frame) -> (action "a", reply or None), one call per control step, as ChunkBroker. The first chunk is
+    fetched synchronously. A chunk's step 0 is the step whose frame requested it; at its step `replan` the next
+    chunk is requested in a background thread from that step's frame (so requests are `replan` steps apart, as
+    ChunkBroker's), and the current chunk keeps executing meanwhile. The delay is measured in control steps: the
+    act calls between the request and the one that finds its reply. The reply takes over at its step `delay`
+    (the steps before it ran from the old chunk while waiting) and is returned on that step with "rtc_delay"
+    added. If the old chunk runs out first, act blocks for the reply.
+
+    rtc=True sends the unexecuted remainder of the current chunk ("prev_actions", from the request's step on) and
+    the expected delay ("inference_delay": the largest of the last `delay_window` measured delays, `initial_delay`
+    before any, at most the remainder's length), so the policy continues those steps (guided real-time chunking);
+    rtc=False is naive asynchronous execution (the same schedule, the new chunk unguided).
+    simulated_delay: run each request synchronously but switch to its reply only that many steps later, as if
+    inference took that long (a deterministic schedule for benchmarks and tests; no thread).
+    """
+
+    def __init__(
+        self,
+        policy: Policy,
+        replan: int,
+        *,
+        rtc: bool = True,
+        initial_delay: int = 0,
+        delay_window: int = 5,
+        simulated_delay: int | None = None,
+    ):
+        if replan <= 0 or initial_delay < 0 or delay_window <= 0 or (simulated_delay or 0) < 0:
+            raise ValueError(f"AsyncChunkBroker: replan ({replan}) and delay_window ({delay_window}) must be "
+                             f"positive, initial_delay ({initial_delay}) and simulated_delay ({simulated_delay}) "
+                             ">= 0")  # fmt: skip
+        self.policy, self.replan, self.rtc = policy, replan, rtc
+        self.initial_delay, self.simulated_delay = initial_delay, simulated_delay
+        self.delays: deque[int] = deque(maxlen=delay_window)
+        self._executor = ThreadPoolExecutor(1, thread_name_prefix="acot-broker") if simulated_delay is None else None
+        self._chunk: np.ndarray | None = None
+        self._pending: Future | None = None
+        self.reset()
+
+    def reset(self) -> None:
+        """A new episode: the chunk in hand and any reply still coming are dropped (measured delays are kept)."""
+        self.wait()
+        self._chunk, self._pending = None, None
+        self._index = self._step = self._requested_at = 0
+
+    def wait(self, timeout: float | None = None) -> None:
+        """Block until the request in flight (if any) has its reply (or failed: act raises it on its next call)."""
+        if self._pending is not None:
+            concurrent.futures.wait([self._pending], timeout)
+
+    def close(self) -> None:
+        self.wait()
+        if self._executor is not None:
+            self._executor.shutdown()
+
+    def expected_delay(self) -> int:
+        return max(self.delays) if self.delays else self.initial_delay
+
+    def _arrived(self) -> bool:
+        if self._pending is None or not self._pending.done():
+            return False
+        return self.simulated_delay is None or self._step - self._requested_at >= self.simulated_delay
+
+    def _request(self, frame: dict) -> None:
+        if self.rtc:
+            rest = self._chunk[self._index :]
+            frame = {**frame, "prev_actions": rest, "inference_delay": min(self.expected_delay(), len(rest))}
+        if self._executor is not None:
+            self._pending = self._executor.submit(self.policy.infer, frame)
+        else:
+            self._pending = Future()
+            self._pending.set_result(self.policy.infer(frame))
+        self._requested_at = self._step
+
+    def act(self, frame: dict) -> tuple[np.ndarray, dict | None]:
+        reply = None
+        if self._chunk is None:
+            reply = self.policy.infer(frame)
+            self._chunk, self._index = np.asarray(reply["actions"]), 0
+        elif self._pending is not None and (self._arrived() or self._index >= len(self._chunk)):
+            # A reply is due; one that is not yet here when the old chunk is spent is waited for.
+            reply = {**self._pending.result(), "rtc_delay": self._step - self._requested_at}
+            self._pending = None
+            self.delays.append(reply["rtc_delay"])
+            self._chunk = np.asarray(reply["actions"])
+            self._index = min(reply["rtc_delay"], len(self._chunk) - 1)
+        if self._pending is None and self._index >= self.replan:
+            self._request(frame)
+        action = self._chunk[self._index]
+        self._index += 1
+        self._step += 1
         return action, reply

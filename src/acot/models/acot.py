@@ -27,8 +27,9 @@ from acot.models.agp import make_agp
 from acot.models.backbone import PrefixCache, VLMBackbone
 from acot.models.ear import ExplicitActionReasoner
 from acot.models.expert import ExpertLayer, FlowDenoiser, Guide
-from acot.models.flow import euler_times, interpolate, masked_mse, sample_time, velocity_target
+from acot.models.flow import euler_times, interpolate, masked_mse, rtc_velocity, sample_time, velocity_target
 from acot.models.iar import ImplicitActionReasoner
+from acot.models.rtc import RTCRequest, guidance_target, steps_at_spacing
 from acot.types import ActionTargets, Observation
 
 
@@ -207,11 +208,13 @@ class ACoTPolicy(nn.Module):
         ref_num_steps: int | None = None,
         generator: torch.Generator | None = None,
         reference: torch.Tensor | None = None,
+        rtc: RTCRequest | None = None,
     ) -> dict[str, torch.Tensor | None]:
         """-> actions "b H a" and coarse_actions "b H_ref a" (None without EAR), in the model's action space.
 
         reference "b H_ref a": guide the head with this reference instead of the EAR's (training's teacher
-        forcing at inference; for analysis, e.g. how much the head relies on the reference being right)."""
+        forcing at inference; for analysis, e.g. how much the head relies on the reference being right).
+        rtc: guided real-time chunking toward the previous chunk's remainder (acot.models.rtc); None: unguided."""
         cfg, b = self.cfg, obs.batch_size
         device = obs.tokens.device
         state = self._state(obs)
@@ -226,6 +229,7 @@ class ACoTPolicy(nn.Module):
                 self.ear.velocity_field(cache, cfg.reference.horizon, state=state),
                 coarse.float(),
                 ref_num_steps or cfg.reference.num_steps,
+                self._reference_guidance(rtc, coarse.shape),
             )
             if reference is not None:
                 self._check_chunk("reference", reference, cfg.reference.horizon, b)
@@ -234,15 +238,40 @@ class ACoTPolicy(nn.Module):
         x = torch.randn(shape, generator=generator, device=device) if noise is None else noise
         self._check_chunk("noise", x, cfg.head.horizon, b)
         guide = self._guide(z_ex, None, z_im, None)
+        guidance = None
+        if rtc is not None:
+            c = rtc.config
+            guidance = (*guidance_target(rtc.prev_chunk, rtc.prev_len, rtc.delay, c.execution_horizon, shape,
+                                         c.schedule, "prev_chunk"), c)  # fmt: skip
         x = self._integrate(
             self.head.velocity_field(cache, cfg.head.horizon, state=state, guide=guide),
             x.float(),
             num_steps or cfg.head.num_steps,
+            guidance,
         )
         return {"actions": x, "coarse_actions": coarse}
 
+    def _reference_guidance(self, rtc: RTCRequest | None, shape: tuple[int, int, int]):
+        """The EAR's RTC guidance under reference="ear_and_head": delay and horizon in reference steps."""
+        if rtc is None or rtc.config.reference == "head_only":
+            return None
+        if rtc.prev_reference is None:
+            raise ValueError("RTC reference='ear_and_head' needs prev_reference (the previous reference's remainder)")
+        c, head, ref = rtc.config, self.cfg.head, self.cfg.reference
+        delay = rtc.delay if isinstance(rtc.delay, int) else torch.as_tensor(rtc.delay)
+        to_ref = lambda n: steps_at_spacing(n, head.shift, ref.shift)  # noqa: E731
+        delay = to_ref(delay) if isinstance(delay, int) else torch.tensor([to_ref(int(d)) for d in delay.reshape(-1)])
+        return (*guidance_target(rtc.prev_reference, rtc.prev_reference_len, delay, to_ref(c.execution_horizon),
+                                 tuple(shape), c.schedule, "prev_reference"), c)  # fmt: skip
+
     @staticmethod
-    def _integrate(velocity, x: torch.Tensor, num_steps: int) -> torch.Tensor:
+    def _integrate(velocity, x: torch.Tensor, num_steps: int, guidance=None) -> torch.Tensor:
+        """Euler from t=1 to 0; guidance: (target "b t a", weights "b t", RTCConfig) for RTC, else None."""
         for t, dt in euler_times(num_steps):
-            x = x - dt * velocity(x, torch.full((x.shape[0],), t, device=x.device))
+            if guidance is None:
+                v = velocity(x, torch.full((x.shape[0],), t, device=x.device))
+            else:
+                target, weights, c = guidance
+                v = rtc_velocity(velocity, x, t, target, weights, c.max_guidance_weight, c.jacobian)
+            x = x - dt * v
         return x
