@@ -5,7 +5,11 @@ camera keys -> uint8 "h w c" images with h, w > 0 and c = 3; the state key -> a 
 integer or float array, or a list of ints and floats) of the length the checkpoint was trained with (its
 normalization statistics); "prompt" -> a string of at most `max_prompt_chars` characters. An optional "seed"
 (an integer in [0, 2**63); nil = none) gives the request its own sampling noise, so its actions never depend on
-which other requests it was batched with. Other keys are ignored.
+which other requests it was batched with. Optional "prev_actions" (a finite numeric "t a" array, or a list of
+equal-length lists of numbers, in the reply's action space, 1 <= t <= the chunk's steps, a = its action dim) with
+"inference_delay" (an integer in [0, t]; nil = none for both) ask for guided real-time chunking: the chunk
+continues those not yet executed steps, its first `inference_delay` as close to them as the guidance gets
+(acot.policy). Other keys are ignored.
 """
 
 from __future__ import annotations
@@ -16,6 +20,7 @@ import numpy as np
 
 SEED_KEY = "seed"
 MAX_SEED = 2**63
+PREV_ACTIONS, INFERENCE_DELAY = "prev_actions", "inference_delay"
 
 
 class FrameChecker:
@@ -40,6 +45,7 @@ class FrameChecker:
         stats = policy.normalizer.stats.get(self.state_key) if self.state_key else None
         self.state_shape = None if stats is None else (len(stats.mean),)
         self.max_prompt_chars = max_prompt_chars
+        self.action_steps, self.action_dim = policy.metadata["action_horizon"], policy.metadata["action_dim"]
         names = sorted(self._client_name, key=len, reverse=True)
         self._names = re.compile("|".join(re.escape(repr(k)) for k in names)) if names else None
 
@@ -69,7 +75,35 @@ class FrameChecker:
         if self.state_key is not None:
             frame[self.state_key] = self._state(frame[self.state_key])
         self._check_prompt(frame["prompt"])
-        return {k: frame[k] for k in self.frame_keys}, self._seed(request.get(SEED_KEY))
+        return {k: frame[k] for k in self.frame_keys} | self._rtc(request), self._seed(request.get(SEED_KEY))
+
+    def _rtc(self, request: dict) -> dict:
+        """The real-time chunking fields, checked ({} when the request carries neither)."""
+        prev, delay = request.get(PREV_ACTIONS), request.get(INFERENCE_DELAY)
+        if prev is None and delay is None:
+            return {}
+        if prev is None or delay is None:
+            given, other = (PREV_ACTIONS, INFERENCE_DELAY) if delay is None else (INFERENCE_DELAY, PREV_ACTIONS)
+            raise ValueError(f"{given!r} needs {other!r} too (both or neither)")
+        want = f"a numeric (t, {self.action_dim}) array with 1 <= t <= {self.action_steps}"
+        actions = prev if isinstance(prev, np.ndarray) else None
+        if isinstance(prev, list) and all(
+            isinstance(r, list) and all(type(x) in (int, float) for x in r) for r in prev
+        ):
+            rows = {len(r) for r in prev}
+            actions = np.asarray(prev, dtype=np.float64) if len(rows) == 1 else None
+        if actions is None:
+            raise ValueError(f"{PREV_ACTIONS!r} must be {want}, got {type(prev).__name__}")
+        if (actions.dtype.kind not in "iuf" or actions.ndim != 2 or not 1 <= actions.shape[0] <= self.action_steps
+                or actions.shape[1] != self.action_dim):  # fmt: skip
+            raise ValueError(f"{PREV_ACTIONS!r} must be {want}, got {actions.dtype} {actions.shape}")
+        if actions.dtype.kind == "f" and not np.isfinite(actions).all():
+            raise ValueError(f"{PREV_ACTIONS!r} contains NaN or infinite values")
+        steps = actions.shape[0]
+        if isinstance(delay, bool | np.bool_) or not isinstance(delay, int | np.integer) or not 0 <= delay <= steps:
+            raise ValueError(f"{INFERENCE_DELAY!r} must be an integer in [0, {steps}] (the steps of {PREV_ACTIONS!r}), "
+                             f"got {delay!r:.40}")  # fmt: skip
+        return {PREV_ACTIONS: actions, INFERENCE_DELAY: int(delay)}
 
     def _check_image(self, key: str, image) -> None:
         if not (isinstance(image, np.ndarray) and image.dtype == np.uint8 and image.ndim == 3
