@@ -1,7 +1,9 @@
 """`ACoTPolicy`: this project's model (acot.models.ACoTPolicy, as `self.model`) behind LeRobot's policy interface.
 
     forward(batch)              -> (loss, {"loss_head", "loss_ref"})            lerobot-train
-    predict_action_chunk(batch) -> "b chunk_size a" normalized actions         (the postprocessor un-normalizes)
+    predict_action_chunk(batch) -> "b chunk_size a" normalized actions         (the postprocessor un-normalizes);
+                                   with LeRobot's RTC arguments (inference_delay, prev_chunk_left_over and
+                                   optionally execution_horizon) and `config.rtc_config` set, guided RTC
     select_action(batch)        -> "b a": the next action of LeRobot's action queue, refilled with the first
                                    n_action_steps of a new chunk whenever it runs empty (lerobot-eval)
     last_coarse_actions         -> "b t_ref a": the EAR's reference of the latest chunk (None without EAR),
@@ -30,6 +32,7 @@ from torch import Tensor
 from acot.data.pipeline import make_tokenizer, pad_to
 from acot.data.transforms import augment, image_to_model, resize_with_pad, tokenize
 from acot.models import ACoTPolicy as ACoTModel
+from acot.models.rtc import from_lerobot
 from acot.types import ActionTargets, Observation
 
 from .configuration_acot import ACoTConfig
@@ -163,20 +166,28 @@ class ACoTPolicy(PreTrainedPolicy):
         self, batch: dict[str, Tensor], noise: Tensor | None = None, ref_noise: Tensor | None = None, **kwargs
     ) -> Tensor:
         """-> "b chunk_size a" normalized actions. noise "b H a_model" / ref_noise "b H_ref a_model": the flow
-        starts (as CheckpointPolicy draws them: head first, then reference); sampled when None."""
+        starts (as CheckpointPolicy draws them: head first, then reference); sampled when None. kwargs: LeRobot's
+        RTC arguments (prev_chunk_left_over normalized, as this method returns chunks; acot.models.rtc.from_lerobot)."""
         self.eval()
         obs = self.observation(batch)
         device = obs.tokens.device
+        prev = kwargs.get("prev_chunk_left_over")
+        rtc = from_lerobot(None if prev is None else prev.to(device), kwargs.get("inference_delay"),
+                           kwargs.get("execution_horizon"), getattr(self.config, "rtc_config", None))  # fmt: skip
         out = self.model.sample_actions(
             obs,
             noise=None if noise is None else noise.to(device),
             ref_noise=None if ref_noise is None else ref_noise.to(device),
             num_steps=self.config.num_steps or None,
             ref_num_steps=self.config.ref_num_steps or None,
+            rtc=rtc,
         )
         coarse = out.get("coarse_actions")
         self.last_coarse_actions = None if coarse is None else coarse[..., : self.action_dim]
         return out["actions"][..., : self.action_dim]
+
+    def supports_rtc(self) -> bool:
+        return True
 
     @torch.no_grad()
     def select_action(self, batch: dict[str, Tensor], **kwargs) -> Tensor:

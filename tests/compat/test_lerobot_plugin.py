@@ -165,6 +165,25 @@ def test_select_action_runs_n_action_steps_of_each_chunk(trained, dataset):
     assert not torch.allclose(again, first[:, 0])
 
 
+def test_rtc_arguments_of_lerobot_rollout(trained, dataset):
+    """lerobot-rollout's RTC engine accepts the plugin, and its arguments guide the chunk onto the previous one."""
+    from lerobot.policies.rtc.configuration_rtc import RTCConfig
+    from lerobot.rollout.inference.rtc import supports_rtc_inference
+
+    folder, _ = trained
+    policy, pre, _ = _reload(folder)
+    assert supports_rtc_inference(policy)
+    batch = pre(_frame_batch(dataset, 5))
+    noise = torch.randn(1, 10, policy.model_cfg.action_dim, generator=torch.Generator().manual_seed(0))
+    prev = torch.randn(6, 4, generator=torch.Generator().manual_seed(1))  # the rollout's 2-D left-over
+    free = policy.predict_action_chunk(batch, noise=noise)
+    unguided = policy.predict_action_chunk(batch, noise=noise, inference_delay=3, prev_chunk_left_over=prev)
+    assert torch.equal(unguided, free)  # no rtc_config: LeRobot samples unguided too
+    policy.config.rtc_config = RTCConfig(execution_horizon=6)
+    guided = policy.predict_action_chunk(batch, noise=noise, inference_delay=3, prev_chunk_left_over=prev)
+    assert (guided[0, :3] - prev[:3]).abs().mean() < 0.5 * (free[0, :3] - prev[:3]).abs().mean()
+
+
 def test_loading_is_strict(trained, tmp_path):
     folder, _ = trained
     broken = tmp_path / "broken"

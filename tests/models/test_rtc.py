@@ -4,11 +4,13 @@ LeRobot's own numbers for the same guidance are in test_lerobot_rtc_golden.py.""
 
 from __future__ import annotations
 
+import types
+
 import pytest
 import torch
 
 from acot.models.flow import euler_times, rtc_guidance_weight, rtc_prefix_weights
-from acot.models.rtc import RTCConfig, RTCRequest, resample, steps_at_spacing
+from acot.models.rtc import RTCConfig, RTCRequest, from_lerobot, resample, steps_at_spacing
 from tests.models.test_policy import build, fixed_noise
 
 PRESETS = ["pi05", "pi0", "acot_ear", "acot_iar", "acot"]
@@ -136,3 +138,18 @@ def test_resample_interpolates_between_steps():
     assert resample(chunk, 1, 2).flatten().tolist() == [0, 2, 4]
     assert resample(chunk, 2, 1).flatten().tolist() == [0, 0.5, 1, 1.5, 2, 2.5, 3, 3.5, 4]
     assert resample(chunk, 1, 2, offset=1).flatten().tolist() == [1, 3]
+
+
+def test_lerobot_arguments_become_a_request():
+    schedule = types.SimpleNamespace(value="EXP")  # LeRobot's RTCAttentionSchedule is a str Enum
+    config = types.SimpleNamespace(enabled=True, execution_horizon=7, max_guidance_weight=4.0,
+                                   prefix_attention_schedule=schedule)  # fmt: skip
+    prev = torch.randn(6, 3)
+    request = from_lerobot(prev, 2, None, config)
+    assert request.prev_chunk.shape == (1, 6, 3) and request.delay == 2
+    assert request.config == RTCConfig(execution_horizon=7, max_guidance_weight=4.0, schedule="exp")
+    assert from_lerobot(prev, 2, 5, config).config.execution_horizon == 5
+    assert from_lerobot(None, 2, None, config) is None and from_lerobot(prev, 2, None, None) is None
+    assert from_lerobot(prev, 2, None, types.SimpleNamespace(**{**vars(config), "enabled": False})) is None
+    with pytest.raises(ValueError, match="inference_delay"):
+        from_lerobot(prev, None, None, config)

@@ -134,3 +134,27 @@ def guidance_target(
     pairs = zip(delays, lens, strict=True)
     weights = torch.stack([rtc_prefix_weights(d, min(horizon, n), total, schedule) for d, n in pairs])
     return target, weights.to(prev.device)
+
+
+def from_lerobot(
+    prev_chunk_left_over: torch.Tensor | None,
+    inference_delay: int | None,
+    execution_horizon: int | None,
+    rtc_config,
+) -> RTCRequest | None:
+    """LeRobot's predict_action_chunk RTC arguments -> an RTCRequest, or None where LeRobot samples unguided (no
+    rtc_config, rtc_config.enabled False, or no previous chunk). rtc_config: LeRobot's RTCConfig (read by its
+    attribute names: enabled, execution_horizon, max_guidance_weight, prefix_attention_schedule, an enum or
+    string such as "LINEAR"); execution_horizon None means rtc_config's, as in LeRobot."""
+    if rtc_config is None or not getattr(rtc_config, "enabled", True) or prev_chunk_left_over is None:
+        return None
+    if inference_delay is None:
+        raise ValueError("prev_chunk_left_over needs inference_delay (the steps executed while the chunk is computed)")
+    schedule = getattr(rtc_config.prefix_attention_schedule, "value", rtc_config.prefix_attention_schedule)
+    config = RTCConfig(
+        execution_horizon=rtc_config.execution_horizon if execution_horizon is None else execution_horizon,
+        max_guidance_weight=float(rtc_config.max_guidance_weight),
+        schedule=str(schedule).lower(),
+    )
+    prev = prev_chunk_left_over if prev_chunk_left_over.ndim == 3 else prev_chunk_left_over[None]
+    return RTCRequest(prev.float(), int(inference_delay), config=config)
