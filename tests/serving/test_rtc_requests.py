@@ -60,6 +60,8 @@ def test_bad_rtc_fields_get_a_text_reply_naming_them(served):
     }
     with PolicyClient("127.0.0.1", running.port) as client:
         for name, (payload, message) in bad.items():
+            with pytest.raises(ValueError, match=message):  # refused by the checks of acot.serving.frames
+                running.server.frames(payload)
             with pytest.raises(ServerError, match=message):
                 client.infer(payload)
             assert client.infer(good)["actions"].shape == (10, adim), f"server stopped answering after {name}"

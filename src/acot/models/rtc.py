@@ -128,9 +128,7 @@ def guidance_target(
     if any(not 0 <= n <= prev.shape[1] for n in lens) or any(d < 0 for d in delays):
         raise ValueError(f"RTC {name}: lengths {lens} must be in [0, {prev.shape[1]}] and delays {delays} >= 0")
     target = torch.zeros(shape, dtype=torch.float32, device=prev.device)
-    target[:, : prev.shape[1], : prev.shape[2]] = prev.float()
-    for i, n in enumerate(lens):
-        target[i, n:] = 0.0
+    target[:, : prev.shape[1], : prev.shape[2]] = prev.float()  # steps past a sample's length get weight 0
     pairs = zip(delays, lens, strict=True)
     weights = torch.stack([rtc_prefix_weights(d, min(horizon, n), total, schedule) for d, n in pairs])
     return target, weights.to(prev.device)
