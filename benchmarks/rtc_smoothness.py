@@ -12,6 +12,8 @@ executes `--steps` control steps through acot.policy's brokers, requesting a chu
   naive   AsyncChunkBroker(rtc=False): the old chunk runs on for the delay; the new one takes over at its step
           `delay`, unguided
   rtc     AsyncChunkBroker(rtc=True): the same schedule; the new chunk is guided onto the old one's remainder
+  rtc+ear (EAR presets) the same with RTCConfig(reference="ear_and_head"): the EAR's reference is guided too,
+          toward the remainder resampled at the reference's spacing
 The delay is simulated (`simulated_delay`: the reply is used that many steps after its request), so every run is
 a deterministic function of its seed. Printed per mode and delay: the mean |a_t - a_{t-1}| (over the two action
 dims) at the steps where a new chunk takes over and within chunks, and their ratio; averaged over `--seeds` seeds.
@@ -30,7 +32,7 @@ import torch
 from acot.config import GemmaConfig, VisionConfig, make_config
 from acot.data.synthetic import random_observation
 from acot.models import ACoTPolicy
-from acot.models.rtc import RTCRequest
+from acot.models.rtc import RTCConfig, RTCRequest, resample
 from acot.policy import AsyncChunkBroker, ChunkBroker
 from acot.types import ActionTargets
 
@@ -77,14 +79,17 @@ class ModelPolicy:
 
     metadata: dict = {}
 
-    def __init__(self, model: ACoTPolicy, obs, seed: int):
+    def __init__(self, model: ACoTPolicy, obs, seed: int, reference: str = "head_only"):
         self.model, self.obs, self.generator = model, obs, torch.Generator().manual_seed(seed)
+        self.config = RTCConfig(reference=reference)
 
     def infer(self, frame: dict) -> dict:
         rtc = None
         if "prev_actions" in frame:
             prev = torch.as_tensor(frame["prev_actions"], dtype=torch.float32)[None]  # "1 t DIMS": zero-padded
-            rtc = RTCRequest(prev, int(frame["inference_delay"]))
+            head, ref = self.model.cfg.head, self.model.cfg.reference
+            prev_ref = resample(prev, head.shift, ref.shift)
+            rtc = RTCRequest(prev, int(frame["inference_delay"]), config=self.config, prev_reference=prev_ref)
         out = self.model.sample_actions(self.obs, generator=self.generator, rtc=rtc)
         return {"actions": out["actions"][0, :, :DIMS].numpy()}
 
@@ -116,19 +121,19 @@ def main() -> None:
     model = train(cfg, obs, args.train_steps)
 
     def broker(mode: str, delay: int, seed: int):
-        policy = ModelPolicy(model, obs, seed)
+        policy = ModelPolicy(model, obs, seed, "ear_and_head" if mode == "rtc+ear" else "head_only")
         if mode == "sync":
             return ChunkBroker(policy, args.replan)
-        return AsyncChunkBroker(policy, args.replan, rtc=mode == "rtc", initial_delay=delay, simulated_delay=delay)
+        return AsyncChunkBroker(policy, args.replan, rtc=mode != "naive", initial_delay=delay, simulated_delay=delay)
 
     print(f"{args.preset} micro, replan every {args.replan} steps, {args.steps} steps x {args.seeds} seeds")
-    print(f"{'mode':<6} {'delay':>5} {'|da| at switch':>15} {'|da| within':>12} {'ratio':>6}")
+    print(f"{'mode':<7} {'delay':>5} {'|da| at switch':>15} {'|da| within':>12} {'ratio':>6}")
     for delay in args.delays:
-        for mode in ("sync", "naive", "rtc"):
+        for mode in ("sync", "naive", "rtc", "rtc+ear")[: 4 if cfg.use_ear else 3]:
             runs = [jumps(broker(mode, delay, seed), args.steps) for seed in range(args.seeds)]
             at, within = statistics.mean(r[0] for r in runs), statistics.mean(r[1] for r in runs)
             shown = "-" if mode == "sync" else str(delay)
-            print(f"{mode:<6} {shown:>5} {at:>15.4f} {within:>12.4f} {at / within:>6.2f}")
+            print(f"{mode:<7} {shown:>5} {at:>15.4f} {within:>12.4f} {at / within:>6.2f}")
 
 
 if __name__ == "__main__":

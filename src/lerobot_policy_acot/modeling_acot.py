@@ -173,7 +173,8 @@ class ACoTPolicy(PreTrainedPolicy):
         device = obs.tokens.device
         prev = kwargs.get("prev_chunk_left_over")
         rtc = from_lerobot(None if prev is None else prev.to(device), kwargs.get("inference_delay"),
-                           kwargs.get("execution_horizon"), getattr(self.config, "rtc_config", None))  # fmt: skip
+                           kwargs.get("execution_horizon"), getattr(self.config, "rtc_config", None),
+                           (self.model_cfg.head.shift, self.model_cfg.reference.shift))  # fmt: skip
         out = self.model.sample_actions(
             obs,
             noise=None if noise is None else noise.to(device),

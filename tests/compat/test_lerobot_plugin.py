@@ -165,22 +165,25 @@ def test_select_action_runs_n_action_steps_of_each_chunk(trained, dataset):
     assert not torch.allclose(again, first[:, 0])
 
 
-def test_rtc_arguments_of_lerobot_rollout(trained, dataset):
+def test_rtc_arguments_of_lerobot_rollout(dataset):
     """lerobot-rollout's RTC engine accepts the plugin, and its arguments guide the chunk onto the previous one."""
     from lerobot.policies.rtc.configuration_rtc import RTCConfig
     from lerobot.rollout.inference.rtc import supports_rtc_inference
 
-    folder, _ = trained
-    policy, pre, _ = _reload(folder)
+    meta = LeRobotDatasetMetadata("local/tiny", root=dataset)
+    cfg = PreTrainedConfig.get_choice_class("acot")(device="cpu", preset="acot")
+    policy = make_policy(cfg, ds_meta=meta)
+    pre, _ = make_pre_post_processors(cfg, dataset_stats=meta.stats)
     assert supports_rtc_inference(policy)
     batch = pre(_frame_batch(dataset, 5))
     noise = torch.randn(1, 10, policy.model_cfg.action_dim, generator=torch.Generator().manual_seed(0))
+    ref_noise = torch.randn(1, 15, policy.model_cfg.action_dim, generator=torch.Generator().manual_seed(2))
     prev = torch.randn(6, 4, generator=torch.Generator().manual_seed(1))  # the rollout's 2-D left-over
-    free = policy.predict_action_chunk(batch, noise=noise)
-    unguided = policy.predict_action_chunk(batch, noise=noise, inference_delay=3, prev_chunk_left_over=prev)
-    assert torch.equal(unguided, free)  # no rtc_config: LeRobot samples unguided too
+    free = policy.predict_action_chunk(batch, noise=noise, ref_noise=ref_noise)
+    rtc = dict(noise=noise, ref_noise=ref_noise, inference_delay=3, prev_chunk_left_over=prev)
+    assert torch.equal(policy.predict_action_chunk(batch, **rtc), free)  # no rtc_config: unguided, as LeRobot
     policy.config.rtc_config = RTCConfig(execution_horizon=6)
-    guided = policy.predict_action_chunk(batch, noise=noise, inference_delay=3, prev_chunk_left_over=prev)
+    guided = policy.predict_action_chunk(batch, **rtc)
     assert (guided[0, :3] - prev[:3]).abs().mean() < 0.5 * (free[0, :3] - prev[:3]).abs().mean()
 
 

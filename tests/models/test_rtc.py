@@ -57,7 +57,7 @@ def test_guidance_pulls_the_prefix_onto_the_previous_chunk(preset, jacobian):
     noise, ref_noise = fixed_noise(cfg, 2)
     prev, delay = prev_chunk(cfg, 2, 8), 3
     free = policy.sample_actions(obs, noise=noise, ref_noise=ref_noise)
-    rtc = RTCRequest(prev, delay, config=RTCConfig(execution_horizon=6, jacobian=jacobian))
+    rtc = RTCRequest(prev, delay, config=RTCConfig(execution_horizon=6, jacobian=jacobian, reference="head_only"))
     out = policy.sample_actions(obs, noise=noise, ref_noise=ref_noise, rtc=rtc)
     gap_free = (free["actions"][:, :delay] - prev[:, :delay]).abs().mean()
     gap = (out["actions"][:, :delay] - prev[:, :delay]).abs().mean()
@@ -84,12 +84,16 @@ def test_per_sample_delays_and_lengths_equal_separate_calls():
     noise, ref_noise = fixed_noise(cfg, 2)
     prev = prev_chunk(cfg, 2, 9)
     lengths, delays = torch.tensor([9, 6]), torch.tensor([2, 4])
-    both = policy.sample_actions(obs, noise=noise, ref_noise=ref_noise, rtc=RTCRequest(prev, delays, lengths))
+    ref, ref_lengths = resample(prev, 1, 2), torch.tensor([5, 3])  # frames 0, 2, .. of each remainder
+    rtc = RTCRequest(prev, delays, lengths, prev_reference=ref, prev_reference_len=ref_lengths)
+    both = policy.sample_actions(obs, noise=noise, ref_noise=ref_noise, rtc=rtc)
     for i in range(2):
         one = obs.map(lambda x, i=i: x[i : i + 1])
-        alone = policy.sample_actions(one, noise=noise[i : i + 1], ref_noise=ref_noise[i : i + 1],
-                                      rtc=RTCRequest(prev[i : i + 1, : lengths[i]], int(delays[i])))  # fmt: skip
-        torch.testing.assert_close(both["actions"][i : i + 1], alone["actions"], atol=1e-5, rtol=1e-5)
+        prev_i = prev[i : i + 1, : lengths[i]]
+        rtc_i = RTCRequest(prev_i, int(delays[i]), prev_reference=resample(prev_i, 1, 2))
+        alone = policy.sample_actions(one, noise=noise[i : i + 1], ref_noise=ref_noise[i : i + 1], rtc=rtc_i)
+        for key in ("actions", "coarse_actions"):
+            torch.testing.assert_close(both[key][i : i + 1], alone[key], atol=1e-5, rtol=1e-5)
 
 
 def test_ear_and_head_guides_the_reference():
@@ -99,7 +103,7 @@ def test_ear_and_head_guides_the_reference():
     prev_ref = resample(prev, cfg.head.shift, cfg.reference.shift)
     assert prev_ref.shape[1] == 4  # frames 0, 2, 4, 6 of the 8
     free = policy.sample_actions(obs, noise=noise, ref_noise=ref_noise)
-    config = RTCConfig(reference="ear_and_head")
+    config = RTCConfig()  # reference="ear_and_head", the default
     out = policy.sample_actions(obs, noise=noise, ref_noise=ref_noise,
                                 rtc=RTCRequest(prev, 4, config=config, prev_reference=prev_ref))  # fmt: skip
     d_ref = steps_at_spacing(4, cfg.head.shift, cfg.reference.shift)  # frames 0..3 -> reference steps 0, 1
@@ -148,6 +152,7 @@ def test_lerobot_arguments_become_a_request():
     request = from_lerobot(prev, 2, None, config)
     assert request.prev_chunk.shape == (1, 6, 3) and request.delay == 2
     assert request.config == RTCConfig(execution_horizon=7, max_guidance_weight=4.0, schedule="exp")
+    assert request.prev_reference.shape == (1, 3, 3)  # frames 0, 2, 4 of the 6: the reference's spacing
     assert from_lerobot(prev, 2, 5, config).config.execution_horizon == 5
     assert from_lerobot(None, 2, None, config) is None and from_lerobot(prev, 2, None, None) is None
     assert from_lerobot(prev, 2, None, types.SimpleNamespace(**{**vars(config), "enabled": False})) is None

@@ -11,14 +11,17 @@ horizon (LeRobot 0.6.1's guided RTC; its RTCConfig has the same three settings a
                 t' <= H, a' <= the model's action dim; zero-padded as LeRobot pads), the delay per sample, and for
                 reference="ear_and_head" the remainder of the previous reference at the EAR's spacing
 
-reference (ACoT, whose EAR samples a coarse reference before the head samples its chunk):
-    "head_only"     only the head's denoising is guided; the EAR samples its reference as without RTC (default:
-                    the guidance LeRobot validated, on the trajectory that is executed; the head's guidance alone
-                    keeps the executed prefix continuous, and it needs nothing the previous reply did not carry)
-    "ear_and_head"  the EAR's denoising is guided too, toward `prev_reference` (the previous plan at the EAR's
-                    spacing, reference.shift frames per step, aligned to the new chunk's first frame), with the
-                    delay and horizon converted from head steps to reference steps (rounded up), so the head is
-                    guided by a reference that agrees with the prefix it is pulled to
+reference (ACoT, whose EAR samples a coarse reference before the head samples its chunk; models without EAR ignore
+it):
+    "ear_and_head"  (default) the EAR's denoising is guided too, toward `prev_reference` (the previous plan at the
+                    EAR's spacing, reference.shift frames per step, aligned to the new chunk's first frame), with
+                    the delay and horizon converted from head steps to reference steps (rounded up). The head
+                    attends to the reference (AGP), so a reference that agrees with the prefix the head is pulled
+                    to keeps the two from pulling apart: in benchmarks/rtc_smoothness.py (acot, delays 2 and 4) the
+                    step-to-step change within chunks stays at its synchronous size (0.21 vs 0.20), where
+                    "head_only" raises it to 0.25-0.27; the jumps at chunk switches are removed alike by both.
+    "head_only"     only the head's denoising is guided; the EAR samples its reference as without RTC (what
+                    LeRobot's guidance does for its single denoiser; needs no prev_reference)
 """
 
 from __future__ import annotations
@@ -45,7 +48,7 @@ class RTCConfig:
     max_guidance_weight: float = 10.0
     schedule: str = "linear"
     jacobian: str = "identity"
-    reference: str = "head_only"
+    reference: str = "ear_and_head"
 
     def __post_init__(self) -> None:
         if self.execution_horizon < 1:
@@ -139,11 +142,14 @@ def from_lerobot(
     inference_delay: int | None,
     execution_horizon: int | None,
     rtc_config,
+    shifts: tuple[int, int] = (1, 2),
 ) -> RTCRequest | None:
     """LeRobot's predict_action_chunk RTC arguments -> an RTCRequest, or None where LeRobot samples unguided (no
     rtc_config, rtc_config.enabled False, or no previous chunk). rtc_config: LeRobot's RTCConfig (read by its
     attribute names: enabled, execution_horizon, max_guidance_weight, prefix_attention_schedule, an enum or
-    string such as "LINEAR"); execution_horizon None means rtc_config's, as in LeRobot."""
+    string such as "LINEAR"); execution_horizon None means rtc_config's, as in LeRobot. shifts: the head's and the
+    reference's frames per step; the EAR's prev_reference is the remainder resampled at the reference's spacing
+    (the plugin normalizes the reference with the action statistics, so it is the same plan in the same space)."""
     if rtc_config is None or not getattr(rtc_config, "enabled", True) or prev_chunk_left_over is None:
         return None
     if inference_delay is None:
@@ -155,4 +161,5 @@ def from_lerobot(
         schedule=str(schedule).lower(),
     )
     prev = prev_chunk_left_over if prev_chunk_left_over.ndim == 3 else prev_chunk_left_over[None]
-    return RTCRequest(prev.float(), int(inference_delay), config=config)
+    prev = prev.float()
+    return RTCRequest(prev, int(inference_delay), config=config, prev_reference=resample(prev, *shifts))

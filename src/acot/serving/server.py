@@ -1,7 +1,9 @@
 """`acot serve`: a checkpoint behind openpi's websocket policy protocol.
 
     connect            -> the server sends the policy metadata (one msgpack frame)
-    request (msgpack)  -> {"actions": "t a", "coarse_actions": "t_ref a", "policy_timing", "server_timing"}
+    request (msgpack)  -> {"actions": "t a", "coarse_actions": "t_ref a", "policy_timing", "server_timing"};
+                          with "prev_actions" + "inference_delay" the chunk is guided by real-time chunking
+                          (acot.serving.frames); batches run guided and plain requests as two model calls
     bad request        -> a text frame "bad request: ..." naming the problem (openpi's client raises it); the
                           connection stays open
     GET /healthz       -> 200 OK (any query string; no API key; never waits for the model)
