@@ -51,3 +51,24 @@ def test_every_flag_has_its_own_help(argv, capsys, monkeypatch):
         if text:
             owners.setdefault(text, []).append(flag)
     assert {t: f for t, f in owners.items() if len(f) > 1} == {}
+
+
+def test_serve_passes_its_rtc_settings_to_the_policy(monkeypatch):
+    import acot.policy
+    import acot.serving.server
+    from acot.models.rtc import RTCConfig
+
+    made = {}
+
+    class Policy:
+        def __init__(self, checkpoint, weights, device, rtc):
+            made.update(checkpoint=checkpoint, rtc=rtc)
+
+    monkeypatch.setattr(acot.policy, "CheckpointPolicy", Policy)
+    monkeypatch.setattr(acot.serving.server, "run_server", lambda policy, cfg: made.update(port=cfg.port))
+    main(["serve", "runs/x", "--port", "9", "--rtc-schedule", "exp", "--rtc-execution-horizon", "6",
+          "--rtc-reference", "head_only"])  # fmt: skip
+    assert made == {"checkpoint": "runs/x", "port": 9,
+                    "rtc": RTCConfig(execution_horizon=6, schedule="exp", reference="head_only")}  # fmt: skip
+    with pytest.raises(ValueError, match="execution_horizon=0 must be >= 1"):
+        main(["serve", "runs/x", "--rtc-execution-horizon", "0"])

@@ -260,6 +260,10 @@ def serve(
     max_prompt_chars: int = 2000,
     log_every: int = 100,
     compile: bool = False,
+    rtc_execution_horizon: int = 10,
+    rtc_max_guidance_weight: float = 10.0,
+    rtc_schedule: Literal["zeros", "ones", "linear", "exp"] = "linear",
+    rtc_reference: Literal["ear_and_head", "head_only"] = "ear_and_head",
 ) -> None:
     """Serve CHECKPOINT over openpi's websocket + msgpack protocol (EMA weights, training's transforms).
     --repack IN_KEY FRAME_KEY ... renames client keys, e.g. openpi's LIBERO client against a policy trained on
@@ -268,14 +272,21 @@ def serve(
     Requests that arrive while the model is busy run as one batch of up to --max-batch (1 = no batching),
     waiting at most --batch-wait-ms for other connected clients; a log line every --log-every requests.
     --compile compiles the model for fixed batch sizes (powers of two up to --max-batch; on CUDA one CUDA graph
-    each) before the server opens, so no request waits for compilation."""
+    each) before the server opens, so no request waits for compilation.
+    A request may carry prev_actions (the previous chunk's steps not yet executed) and inference_delay (the
+    control steps that run while this chunk is computed): that chunk is sampled with guided real-time chunking,
+    set by --rtc-* (acot.models.rtc.RTCConfig: the horizon it blends over, the guidance cap, the prefix schedule,
+    and for EAR models whether the reference is guided too)."""
+    from acot.models.rtc import RTCConfig
     from acot.policy import CheckpointPolicy
     from acot.serving.server import ServeConfig, run_server
 
     cfg = ServeConfig(host=host, port=port, api_key=api_key, repack=repack or {}, max_frame_mb=max_frame_mb,
                       max_batch=max_batch, batch_wait_ms=batch_wait_ms, max_prompt_chars=max_prompt_chars,
                       log_every=log_every)  # fmt: skip
-    policy = CheckpointPolicy(checkpoint, weights=weights, device=device)
+    rtc = RTCConfig(execution_horizon=rtc_execution_horizon, max_guidance_weight=rtc_max_guidance_weight,
+                    schedule=rtc_schedule, reference=rtc_reference)  # fmt: skip
+    policy = CheckpointPolicy(checkpoint, weights=weights, device=device, rtc=rtc)
     if compile:
         from acot.models.compile import compile_checkpoint_policy
 
