@@ -28,7 +28,7 @@ import torch
 from acot.config import ModelConfig
 from acot.data.dataset import collate_observations
 from acot.data.pipeline import InputTransform, OutputTransform
-from acot.data.transforms import Normalizer, to_delta
+from acot.data.transforms import Normalizer, prompt_style_of, to_delta
 from acot.files import read_json
 from acot.models import ACoTPolicy
 from acot.models.rtc import RTCConfig, RTCRequest, resample
@@ -104,9 +104,9 @@ class CheckpointPolicy:
         if self.spec["tokenizer"] and (self.path / "tokenizer.json").is_file():  # an export carries its tokenizer
             self.spec = {**self.spec, "tokenizer": str(self.path)}
         s = self.spec
-        # Checkpoints from before prompt styles were recorded were trained on the legacy (lower-cased) prompts.
+        # A checkpoint that records no prompt style was trained on the lowercase prompts (transforms.STYLE_NAMES).
         self.inputs = InputTransform(self.cfg, self.normalizer, s["cameras"], s["state_key"], s["use_state"],
-                                     s["tokenizer"], s.get("prompt_style", "legacy"))  # fmt: skip
+                                     s["tokenizer"], prompt_style_of(s))  # fmt: skip
         self.outputs = OutputTransform(self.normalizer, s["action_key"], tuple(s["delta_mask"]))
         self.num_steps, self.ref_num_steps = num_steps, ref_num_steps
         self.generator = torch.Generator().manual_seed(seed)

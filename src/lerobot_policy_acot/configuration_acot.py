@@ -16,7 +16,7 @@ from lerobot.optim import AdamWConfig, CosineDecayWithWarmupSchedulerConfig
 from lerobot.utils.constants import ACTION, OBS_STATE
 
 from acot.config import PRESETS, ModelConfig
-from acot.data.transforms import check_choice
+from acot.data.transforms import AUGMENT_STYLES, PROMPT_STYLES, check_choice, style_name
 from acot.training.from_lerobot import model_config_of
 
 
@@ -74,8 +74,10 @@ class ACoTConfig(PreTrainedConfig):
         if self.preset not in PRESETS:
             raise ValueError(f"ACoTConfig.preset={self.preset!r}: choose one of {', '.join(PRESETS)}")
         check_choice("ACoTConfig.size", self.size, ("tiny", "paper"))
-        check_choice("ACoTConfig.prompt_style", self.prompt_style, ("openpi", "legacy"))
-        check_choice("ACoTConfig.augment_style", self.augment_style, ("openpi", "legacy"))
+        self.prompt_style = style_name("prompt", self.prompt_style)
+        self.augment_style = style_name("augment", self.augment_style)
+        check_choice("ACoTConfig.prompt_style", self.prompt_style, PROMPT_STYLES)
+        check_choice("ACoTConfig.augment_style", self.augment_style, AUGMENT_STYLES)
         check_choice("ACoTConfig.pad_steps", self.pad_steps, ("repeat", "mask"))
         model = self.model_config()  # validates the horizon overrides
         if not 0 < self.n_action_steps <= model.head.horizon:

@@ -50,8 +50,8 @@ def test_wrist_cameras_get_no_crop_or_rotation():
         assert not torch.equal(images["base_0_rgb"], original["base_0_rgb"])
 
 
-def test_legacy_style_augments_every_camera():
-    assert colours(augmented(0, "legacy")["wrist_0_rgb"]) > 2
+def test_all_cameras_style_augments_every_camera():
+    assert colours(augmented(0, "all_cameras")["wrist_0_rgb"]) > 2
 
 
 def test_colour_jitter_applies_to_about_half_the_images():

@@ -69,7 +69,7 @@ def test_resize_with_pad_keeps_aspect():
 def test_prompt_and_tokens():
     state = np.array([-1.2, -1.0, 0.0, 0.999])
     assert make_prompt(" Pick_up the\ncube ", state) == "Task: Pick up the cube, State: -1 0 128 255;\nAction: "
-    assert make_prompt("Pick_up the cube", state, "legacy").startswith("Task: pick up the cube, State: 0 0 128 255;")
+    assert make_prompt("Pick_up the cube", state, "lowercase").startswith("Task: pick up the cube, State: 0 0 128 255;")
     ids, mask = tokenize(ByteTokenizer(), "Pick the cube", state, 16, 512)
     assert ids.shape == (16,) and mask.all() and ids[0] == 1
     ids, mask = tokenize(ByteTokenizer(), "hi", None, 8, 512)  # pi0: BOS, "hi", then "\n" without a BOS
@@ -98,3 +98,15 @@ def test_local_tokenizer_json_is_used_for_prompts(tmp_path):
         tokenize(hf, "pick", None, max_len=8, vocab_size=4)
     with pytest.raises(FileNotFoundError, match="tokenizer.json"):
         make_tokenizer(str(tmp_path / "missing"))
+
+
+def test_configs_and_checkpoints_with_the_former_style_names_still_load():
+    from acot.data.dataset import DataConfig
+    from acot.data.transforms import prompt_style_of
+
+    old = DataConfig(augment_style="legacy", prompt_style="legacy")
+    assert (old.augment_style, old.prompt_style) == ("all_cameras", "lowercase")
+    assert prompt_style_of({"prompt_style": "legacy"}) == prompt_style_of({}) == "lowercase"
+    assert prompt_style_of({"prompt_style": "openpi"}) == "openpi"
+    with pytest.raises(ValueError, match="prompt_style"):
+        DataConfig(prompt_style="shouting")

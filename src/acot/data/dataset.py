@@ -22,6 +22,8 @@ from acot.config import ModelConfig
 from acot.data.pipeline import InputTransform, pad_to
 from acot.data.reader import LeRobotDataset
 from acot.data.transforms import (
+    AUGMENT_STYLES,
+    PROMPT_STYLES,
     REFERENCE_STATS_KEY,
     AugmentStyle,
     FeatureStats,
@@ -31,6 +33,7 @@ from acot.data.transforms import (
     PromptStyle,
     check_choice,
     chunk_rows,
+    style_name,
     to_delta,
 )
 from acot.types import ActionTargets, Observation
@@ -73,7 +76,7 @@ class DataConfig:
     use_state: bool = True  # LIBERO in the paper trains without state
     tokenizer: str = ""  # a local folder with tokenizer.json; "" = the offline byte tokenizer
     augment: bool = True
-    # The defaults below follow the official ACoT-VLA code; "mask" / "legacy" are this project's earlier choices.
+    # The defaults below follow the official ACoT-VLA code; the other values are this project's variants.
     pad_steps: PadSteps = "repeat"  # chunk steps past the episode end: repeated last frame, supervised ("repeat")
     augment_style: AugmentStyle = "openpi"  # openpi's crop/rotate (non-wrist cameras) + colour jitter
     prompt_style: PromptStyle = "openpi"  # openpi's PaligemmaTokenizer cleaning (case kept) and token layout
@@ -91,8 +94,10 @@ class DataConfig:
         for name in ("weights", "delta_mask"):
             object.__setattr__(self, name, tuple(getattr(self, name)))
         check_choice("DataConfig.pad_steps", self.pad_steps, ("repeat", "mask"))
-        check_choice("DataConfig.augment_style", self.augment_style, ("openpi", "legacy"))
-        check_choice("DataConfig.prompt_style", self.prompt_style, ("openpi", "legacy"))
+        object.__setattr__(self, "augment_style", style_name("augment", self.augment_style))
+        object.__setattr__(self, "prompt_style", style_name("prompt", self.prompt_style))
+        check_choice("DataConfig.augment_style", self.augment_style, AUGMENT_STYLES)
+        check_choice("DataConfig.prompt_style", self.prompt_style, PROMPT_STYLES)
         self.sources()  # the per-dataset settings must fit the roots
         check_weights(self.weights, self.roots)
 
@@ -389,7 +394,7 @@ def inputs_spec(ds: ACoTDataset) -> dict:
         "action_key": ds.action_key,
         "delta_mask": list(cfg.delta_mask),
         "tokenizer": cfg.tokenizer,
-        "prompt_style": cfg.prompt_style,  # inference must build the same prompts (absent = "legacy" checkpoints)
+        "prompt_style": cfg.prompt_style,  # inference must build the same prompts
         "action_dim": int(ds.actions.shape[-1]),
     }
 

@@ -16,6 +16,8 @@ import torch
 
 from acot.config import ModelConfig
 from acot.data.transforms import (
+    AUGMENT_STYLES,
+    PROMPT_STYLES,
     AugmentStyle,
     ByteTokenizer,
     HFTokenizer,
@@ -49,8 +51,8 @@ class InputTransform:
 
     cameras: model camera name -> frame key. Model cameras without a frame key get a black, masked-out image
     (openpi's convention for robots with fewer cameras than the model).
-    prompt_style: "openpi" (PaligemmaTokenizer's cleaning and layout) or "legacy" (this project's earlier
-    lower-cased prompts); training and inference must use the same. augment_style: see `augment`.
+    prompt_style: "openpi" (PaligemmaTokenizer's cleaning and layout) or "lowercase" (lower-cased prompts, the
+    state clipped before binning); training and inference must use the same. augment_style: see `augment`.
     """
 
     def __init__(
@@ -64,8 +66,8 @@ class InputTransform:
         prompt_style: PromptStyle = "openpi",
         augment_style: AugmentStyle = "openpi",
     ):
-        check_choice("prompt_style", prompt_style, ("openpi", "legacy"))
-        check_choice("augment_style", augment_style, ("openpi", "legacy"))
+        check_choice("prompt_style", prompt_style, PROMPT_STYLES)
+        check_choice("augment_style", augment_style, AUGMENT_STYLES)
         bad = sorted(set(cameras) - set(model.image_keys))
         if bad:
             raise KeyError(f"camera map names model cameras {bad}; the model's cameras are {list(model.image_keys)}")

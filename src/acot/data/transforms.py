@@ -5,7 +5,7 @@ never depends on where it runs. Augmentation is the only training-only step.
 
 Defaults follow the official ACoT-VLA code (openpi-based): chunk steps past the episode end repeat the last
 frame and count as real steps, images are augmented as openpi's `preprocess_observation`, and prompts are cleaned
-and tokenized as openpi's `PaligemmaTokenizer`. The project's earlier choices stay available as named options.
+and tokenized as openpi's `PaligemmaTokenizer`. This project's variants stay available as named options.
 """
 
 from __future__ import annotations
@@ -26,11 +26,27 @@ NormMode = Literal["mean_std", "quantile"]
 # code: LeRobot clamps the query indices and openpi drops the `*_is_pad` flags); "mask": they are marked invalid.
 PadSteps = Literal["repeat", "mask"]
 # "openpi": crop/resize/rotate for non-wrist cameras only, then openpi's (augmax) colour jitter on every camera;
-# "legacy": the project's earlier augmentation (sqrt(0.95) area crop, rotation and jitter on every camera).
-AugmentStyle = Literal["openpi", "legacy"]
-# "openpi": PaligemmaTokenizer's cleaning and layout; "legacy": the project's earlier prompts (lower-cased, the
-# pi0 newline tokenized with the task, the state clipped to [-1, 1] before binning).
-PromptStyle = Literal["openpi", "legacy"]
+# "all_cameras": a sqrt(0.95) area crop, rotation and multiplicative jitter on every camera, wrist cameras included.
+AugmentStyle = Literal["openpi", "all_cameras"]
+AUGMENT_STYLES = ("openpi", "all_cameras")
+# "openpi": PaligemmaTokenizer's cleaning and layout; "lowercase": the task lower-cased, pi0's newline tokenized
+# with the task, the state clipped to [-1, 1] before binning.
+PromptStyle = Literal["openpi", "lowercase"]
+PROMPT_STYLES = ("openpi", "lowercase")
+# Checkpoints written before the styles had these names recorded them as "legacy", and the oldest recorded no
+# prompt style at all (their prompts were the lowercase ones).
+STYLE_NAMES = {"legacy": {"augment": "all_cameras", "prompt": "lowercase"}}
+
+
+def style_name(kind: str, style: str) -> str:
+    """KIND ("augment" or "prompt") style STYLE under today's name (see STYLE_NAMES)."""
+    return STYLE_NAMES.get(style, {}).get(kind, style)
+
+
+def prompt_style_of(spec: dict) -> str:
+    """The prompt style a checkpoint's inputs spec records, under today's name."""
+    return style_name("prompt", spec.get("prompt_style", "lowercase"))
+
 
 # The key of the EAR reference's statistics in a stats file: the official norm_stats.json calls it
 # "coarse_actions" (scripts/compute_norm_stats.py), next to "state" and "actions".
@@ -248,8 +264,8 @@ def augment_openpi(image: torch.Tensor, generator: torch.Generator, wrist: bool)
     return (x.clamp(0, 1) * 2 - 1).to(image.dtype)  # the maps keep [0, 1]; the clamp only catches rounding
 
 
-def augment_legacy(image: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
-    """The project's earlier augmentation, "c h w": random crop (95% area) resized back, rotation within +-5 deg,
+def augment_all_cameras(image: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
+    """The all_cameras augmentation, "c h w": random crop (95% area) resized back, rotation within +-5 deg,
     multiplicative colour jitter, on every camera."""
     c, h, w = image.shape
     r = lambda: torch.rand((), generator=generator).item()  # noqa: E731
@@ -273,9 +289,9 @@ def augment_legacy(image: torch.Tensor, generator: torch.Generator) -> torch.Ten
 
 def augment(image: torch.Tensor, generator: torch.Generator, camera: str, style: AugmentStyle = "openpi"):
     """Training-only augmentation of the model camera `camera`'s "c h w" image in [-1, 1]."""
-    check_choice("augment_style", style, ("openpi", "legacy"))
-    if style == "legacy":
-        return augment_legacy(image, generator)
+    check_choice("augment_style", style, AUGMENT_STYLES)
+    if style == "all_cameras":
+        return augment_all_cameras(image, generator)
     return augment_openpi(image, generator, wrist=is_wrist_camera(camera))
 
 
@@ -311,15 +327,15 @@ class HFTokenizer:
 def discretize_state(state: np.ndarray, bins: int = 256, clip: bool = False) -> list[int]:
     """Normalized state -> bin indices, as pi0.5 writes them into the prompt: openpi's
     np.digitize(state, linspace(-1, 1, bins + 1)[:-1]) - 1, unclipped (below -1 gives -1, above 1 gives bins - 1);
-    clip=True (the legacy prompt) clips to [-1, 1] first."""
+    clip=True (the lowercase prompt style) clips to [-1, 1] first."""
     edges = np.linspace(-1, 1, bins + 1)[:-1]
     return (np.digitize(np.clip(state, -1, 1) if clip else state, edges) - 1).tolist()
 
 
 def clean_task(task: str, style: PromptStyle = "openpi") -> str:
-    """openpi: strip, "_" -> " ", "\n" -> " " (case kept); legacy: strip, "_" -> " ", lower-case."""
-    check_choice("prompt_style", style, ("openpi", "legacy"))
-    if style == "legacy":
+    """openpi: strip, "_" -> " ", "\n" -> " " (case kept); lowercase: strip, "_" -> " ", lower-case."""
+    check_choice("prompt_style", style, PROMPT_STYLES)
+    if style == "lowercase":
         return task.strip().replace("_", " ").lower()
     return task.strip().replace("_", " ").replace("\n", " ")
 
@@ -329,7 +345,7 @@ def make_prompt(task: str, state: np.ndarray | None, style: PromptStyle = "openp
     text = clean_task(task, style)
     if state is None:
         return text + "\n"
-    return f"Task: {text}, State: {' '.join(map(str, discretize_state(state, clip=style == 'legacy')))};\nAction: "
+    return f"Task: {text}, State: {' '.join(map(str, discretize_state(state, clip=style == 'lowercase')))};\nAction: "
 
 
 def encode_prompt(tokenizer, task: str, state: np.ndarray | None, style: PromptStyle = "openpi") -> list[int]:

@@ -27,7 +27,7 @@ TABLES: dict[str, list[Cell]] = {
     "matched": [Cell("baseline", "pi05"), Cell("600M head", "pi05_head600m"),
                 Cell("600M head, 20 steps", "pi05_head600m_20steps"), Cell("EAR 5+5 steps", "acot_ear_5steps"),
                 Cell("+EAR+IAR", "acot")],
-    # The official model against this project's earlier choices on the same budget: residual pre-norm AGP with
+    # The official model against this project's variants on the same budget: residual pre-norm AGP with
     # frame-time RoPE, masked IAR, masked padding steps.
     "variants": [Cell("+EAR+IAR", "acot"), Cell("project variant", "acot_residual", pad_steps="mask")],
 }  # fmt: skip

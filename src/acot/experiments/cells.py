@@ -40,7 +40,7 @@ class Cell:
     seed: int = 0
     ref_horizon: int = 0
     ref_shift: int = 0
-    pad_steps: str = "repeat"  # "mask": steps past the episode end are masked out (this project's earlier choice)
+    pad_steps: str = "repeat"  # "mask": steps past the episode end are masked out of the loss
     init_from: str = ""  # a pretrained start (`acot pretrain`'s base checkpoint); "" = from scratch
     freeze_llm: bool | None = None  # None = the official recipe of the model (TrainConfig.freeze_llm)
     ref_noise_std: tuple[float, ...] = ()  # acot_ref_noise only: its noise scale instead of the preset's
