@@ -170,19 +170,15 @@ def check_same_tensors(a: Path, b: Path) -> None:
 
 
 # ------------------------------------------------------------------------------------------------ inner: official
-def patch_official(cfg: dict):
-    """Point the official module-level sizes at the fixture; -> (acot_vla module, ACOTConfig kwargs)."""
+GEMMA_KEYS = ("width", "depth", "mlp_dim", "num_heads", "num_kv_heads", "head_dim")
+
+
+def patch_geometry(cfg: dict, variants: dict, gemma, siglip, model) -> None:
+    """Point an openpi-style tree's module-level sizes at the fixture's: the Gemma VARIANTS by name, the vocabulary,
+    SigLIP's So400m/14 as the fixture's vision tower, and the image resolution and keys of preprocessing (shared
+    by this script and scripts/openpi_jax_golden.py; the modules are the side venv's openpi ones)."""
     import functools
 
-    import openpi.models.acot_vla as acot_vla
-    import openpi.models.gemma as gemma
-    import openpi.models.model as model
-    import openpi.models.siglip as siglip
-
-    keys = ("width", "depth", "mlp_dim", "num_heads", "num_kv_heads", "head_dim")
-    variants = {name: gemma.Config(**{k: cfg[part][k] for k in keys})
-                for name, part in (("fixture_llm", "llm"), ("fixture_ear", "ear_expert"),
-                                   ("fixture_head", "head_expert"))}  # fmt: skip
     real_get_config = gemma.get_config
     gemma.get_config = lambda variant: variants[variant] if variant in variants else real_get_config(variant)
     gemma.PALIGEMMA_VOCAB_SIZE = cfg["llm"]["vocab_size"]
@@ -201,6 +197,21 @@ def patch_official(cfg: dict):
     model.preprocess_observation = functools.partial(
         model.preprocess_observation, image_keys=tuple(cfg["image_keys"]), image_resolution=size
     )
+
+
+def patch_official(cfg: dict):
+    """Point the official module-level sizes at the fixture; -> (acot_vla module, ACOTConfig kwargs)."""
+
+    import openpi.models.acot_vla as acot_vla
+    import openpi.models.gemma as gemma
+    import openpi.models.model as model
+    import openpi.models.siglip as siglip
+
+    keys = GEMMA_KEYS
+    variants = {name: gemma.Config(**{k: cfg[part][k] for k in keys})
+                for name, part in (("fixture_llm", "llm"), ("fixture_ear", "ear_expert"),
+                                   ("fixture_head", "head_expert"))}  # fmt: skip
+    patch_geometry(cfg, variants, gemma, siglip, model)
     iar = cfg["iar"]
     if not (iar["variant"] == "downsample" and iar["share_every"] == 3 and iar["num_queries"] == 1
             and iar["dim"] == cfg["llm"]["head_dim"] // 2 and iar["num_heads"] == cfg["llm"]["num_heads"]):  # fmt: skip

@@ -35,7 +35,6 @@ resolution are the fixture's; compute_loss runs with train=False (the augmentati
 from __future__ import annotations
 
 import argparse
-import functools
 import subprocess
 import sys
 import tempfile
@@ -155,7 +154,7 @@ def patch_openpi(cfg: dict, lora: dict):
     import openpi.models.model as model
     import openpi.models.siglip as siglip
 
-    keys = ("width", "depth", "mlp_dim", "num_heads", "num_kv_heads", "head_dim")
+    keys = official.GEMMA_KEYS
 
     def variant(part: str, suffix: str):
         configs = {}
@@ -166,24 +165,7 @@ def patch_openpi(cfg: dict, lora: dict):
         return gemma.Config(**{k: cfg[part][k] for k in keys}, lora_configs=configs)
 
     variants = {"fixture_llm": variant("llm", ""), "fixture_expert": variant("head_expert", "_1")}
-    real_get_config = gemma.get_config
-    gemma.get_config = lambda name: variants[name] if name in variants else real_get_config(name)
-    gemma.PALIGEMMA_VOCAB_SIZE = cfg["llm"]["vocab_size"]
-    v = cfg["vision"]
-    real_decode = siglip.decode_variant
-
-    def decode_variant(name):
-        if name != "So400m/14":
-            return real_decode(name)
-        return {"width": v["width"], "depth": v["depth"], "mlp_dim": v["mlp_dim"], "num_heads": v["num_heads"],
-                "patch_size": (v["patch_size"], v["patch_size"])}  # fmt: skip
-
-    siglip.decode_variant = decode_variant
-    size = (v["image_size"], v["image_size"])
-    model.IMAGE_RESOLUTION = size
-    model.preprocess_observation = functools.partial(
-        model.preprocess_observation, image_keys=tuple(cfg["image_keys"]), image_resolution=size
-    )
+    official.patch_geometry(cfg, variants, gemma, siglip, model)
     return dict(dtype="float32", paligemma_variant="fixture_llm", action_expert_variant="fixture_expert",
                 action_dim=cfg["action_dim"], action_horizon=cfg["head"]["horizon"],
                 max_token_len=cfg["max_token_len"], pi05=cfg["time_conditioning"] == "adarms")  # fmt: skip
