@@ -47,10 +47,10 @@ class Config:
 
 def tiny_checkpoint(folder: Path) -> Path:
     """A tiny ACoT checkpoint: two 32 px cameras, a 4-value state, trained one step on a synthetic dataset."""
+    from acot.checkpoints import latest_checkpoint
     from acot.cli import main
     from acot.data.dataset import DataConfig
     from acot.data.writer import LeRobotWriter
-    from acot.training.checkpoint import latest_checkpoint
     from acot.training.train import TrainConfig, train
 
     rng, n = np.random.default_rng(0), 12

@@ -71,8 +71,12 @@ def main() -> None:
     parser.add_argument("--venv", default=str(DEFAULT_VENV), help="side venv (created if missing)")
     parser.add_argument("--python", default=None, help="Python >= 3.12 to create the venv with")
     parser.add_argument("--transformers", default=TRANSFORMERS, help="transformers version for the venv")
-    parser.add_argument("--only", choices=("setup", "default", "compat"), default=None,
-                        help="only make/update the venv, or run one of the two suites")
+    parser.add_argument(
+        "--only",
+        choices=("setup", "default", "compat"),
+        default=None,
+        help="only make/update the venv, or run one of the two suites",
+    )
     parser.add_argument("pytest_args", nargs="*", help="extra pytest arguments (after --)")
     args = parser.parse_args()
     exe = setup(Path(args.venv).expanduser(), args.python, args.transformers)

@@ -195,7 +195,7 @@ def test_checkpoints_of_a_compiled_run_are_the_eager_format(tmp_path):
         for k in a:
             torch.testing.assert_close(b[k], a[k], atol=1e-5, rtol=1e-4)
     policy = ACoTPolicy(make_config("pi05", "tiny"))
-    from acot.training.checkpoint import load_weights
+    from acot.checkpoints import load_weights
 
     load_weights(compiled, policy, "ema")  # loads into an eager policy
     torch.testing.assert_close(torch.tensor(runs["compiled"]["losses"]), torch.tensor(runs["eager"]["losses"]), **TOL)

@@ -1,10 +1,9 @@
 import pytest
 
+from acot.checkpoints import CheckpointError, load_checkpoint_parts
 from acot.data.format import DatasetError
 from acot.data.reader import LeRobotDataset
 from acot.files import read_json
-from acot.policy import load_checkpoint_parts
-from acot.training.checkpoint import CheckpointError
 
 
 class DomainError(ValueError):

@@ -4,11 +4,11 @@ import numpy as np
 import pytest
 import torch
 
+from acot.checkpoints import CheckpointError, latest_checkpoint
 from acot.cli import main
 from acot.data.dataset import ACoTDataset, DataConfig
 from acot.data.transforms import Normalizer
 from acot.policy import CheckpointPolicy
-from acot.training.checkpoint import CheckpointError, latest_checkpoint
 from acot.training.train import TrainConfig, train
 from tests.data.helpers import write_dataset
 

@@ -11,6 +11,7 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
+from acot.checkpoints import training_seconds
 from acot.config import make_config
 from acot.experiments.cells import Budget
 from acot.experiments.grid import GridConfig, grid_cell
@@ -21,7 +22,6 @@ from acot.experiments.tables import grid_tables
 from acot.models import ACoTPolicy
 from acot.models.weights import load_pretrained
 from acot.sim import metaworld as mw
-from acot.training.checkpoint import training_seconds
 
 TINY = Budget(steps=2, batch_size=4, warmup_steps=1, eval_episodes=2, max_steps=8, workers=1, videos=0)
 

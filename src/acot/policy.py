@@ -25,14 +25,12 @@ from typing import NamedTuple, Protocol
 import numpy as np
 import torch
 
-from acot.config import ModelConfig
+from acot.checkpoints import load_checkpoint_parts, load_weights, resolve_policy_path
 from acot.data.dataset import collate_observations
 from acot.data.pipeline import InputTransform, OutputTransform
-from acot.data.transforms import Normalizer, prompt_style_of, to_delta
-from acot.files import read_json
+from acot.data.transforms import prompt_style_of, to_delta
 from acot.models import ACoTPolicy
 from acot.models.rtc import RTCConfig, RTCRequest, resample
-from acot.training.checkpoint import CheckpointError, load_weights, resolve_policy_path, weights_file
 
 
 class Policy(Protocol):
@@ -62,21 +60,6 @@ class Prepared(NamedTuple):
     ref_noise: torch.Tensor
     state: np.ndarray | None
     rtc: RTCPrefix | None = None
-
-
-def load_checkpoint_parts(path: str | Path) -> tuple[ModelConfig, dict, Normalizer, dict]:
-    """-> (model config, inputs spec, normalizer, whole config.json) of a checkpoint or exported policy, with
-    errors naming the file."""
-    weights_file(path)
-    path = Path(path)
-    config = read_json(path / "config.json", CheckpointError)
-    try:
-        model_cfg = ModelConfig.from_dict(config["model"])
-        spec = config["inputs"]
-    except (KeyError, TypeError, ValueError) as exc:
-        raise CheckpointError(f"{path / 'config.json'}: malformed checkpoint config ({exc!r})") from None
-    normalizer = Normalizer.from_json(read_json(path / "norm_stats.json", CheckpointError), str(path))
-    return model_cfg, spec, normalizer, config
 
 
 class CheckpointPolicy:

@@ -184,8 +184,8 @@ def test_other_versions_are_refused_by_name(copy):
 
 @pytest.mark.parametrize("version", VERSIONS)
 def test_stats_and_a_tiny_train_run_on_a_v2_dataset(version, tmp_path, capsys):
+    from acot.checkpoints import latest_checkpoint
     from acot.cli import main
-    from acot.training.checkpoint import latest_checkpoint
 
     root = shutil.copytree(VERSIONS[version] / "dataset", tmp_path / "dataset")
     main(["stats", "--root", str(root)])

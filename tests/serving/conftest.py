@@ -1,8 +1,8 @@
 import pytest
 
+from acot.checkpoints import latest_checkpoint
 from acot.cli import main
 from acot.data.dataset import DataConfig
-from acot.training.checkpoint import latest_checkpoint
 from acot.training.train import TrainConfig, train
 from tests.data.helpers import write_dataset
 

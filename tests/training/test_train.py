@@ -5,18 +5,12 @@ import math
 import pytest
 import torch
 
+from acot.checkpoints import CheckpointError, latest_checkpoint, list_checkpoints, load_weights, training_seconds
 from acot.cli import main
 from acot.config import ModelConfig, make_config
 from acot.data.dataset import DataConfig
 from acot.models import ACoTPolicy
 from acot.training import checkpoint as ckpt_mod
-from acot.training.checkpoint import (
-    CheckpointError,
-    latest_checkpoint,
-    list_checkpoints,
-    load_weights,
-    training_seconds,
-)
 from acot.training.train import TrainConfig, train
 from tests.data.helpers import write_dataset
 

@@ -10,11 +10,11 @@ import numpy as np
 import pytest
 import torch
 
+from acot.checkpoints import latest_checkpoint
 from acot.cli import main
 from acot.data import LeRobotDataset
 from acot.data.dataset import DataConfig
 from acot.policy import CheckpointPolicy
-from acot.training.checkpoint import latest_checkpoint
 from acot.training.train import TrainConfig, train
 from tests.data.helpers import write_keyed_dataset
 

@@ -112,8 +112,8 @@ def finished(checkpoint: Path | None, steps: int) -> bool:
 
 def train_cell(cell: Cell, data: Path, out: Path, budget: Budget, progress: bool) -> Path:
     """Train (or resume, or skip when finished) -> the final checkpoint."""
+    from acot.checkpoints import latest_checkpoint
     from acot.data.dataset import DataConfig
-    from acot.training.checkpoint import latest_checkpoint
     from acot.training.train import train
 
     run = out / "train"
@@ -153,7 +153,7 @@ def timed_train(cell: Cell, data: Path, out: Path, budget: Budget, timing_file: 
     -> (final checkpoint, the timing now in the file). The final checkpoint's own record is used: it sums every
     session up to its last checkpoint, so a session stopped mid-way still counts up to there. Checkpoints from
     before that record existed fall back to adding this session's wall-clock to the file's."""
-    from acot.training.checkpoint import latest_checkpoint, training_seconds
+    from acot.checkpoints import latest_checkpoint, training_seconds
 
     timing = read_json(timing_file) if timing_file.is_file() else {}
     last = latest_checkpoint(out / "train")

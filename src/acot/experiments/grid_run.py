@@ -162,7 +162,7 @@ class GridCells:
     def checkpoint(self, folder: str, what: str) -> Path:
         """The finished checkpoint of a recorded cell, needed to measure WHAT; a record without one is an error
         (training again would measure another model than the one recorded)."""
-        from acot.training.checkpoint import latest_checkpoint
+        from acot.checkpoints import latest_checkpoint
 
         last = latest_checkpoint(self.dir / folder / "train")
         if not finished(last, self.cfg.budget.steps):
@@ -228,7 +228,7 @@ class GridCells:
 def grid(cfg: GridConfig, progress: bool = True) -> dict:
     """Run (or resume, or read from records) every cell, then write OUT/NAME.md and OUT/NAME.json; -> {"table",
     "numbers"}."""
-    from acot.training.checkpoint import latest_checkpoint
+    from acot.checkpoints import latest_checkpoint
 
     cells = GridCells(cfg, progress)
     order = [(row, seed) for seed in cfg.seeds for row in cfg.rows()]  # seed by seed: early seeds complete first

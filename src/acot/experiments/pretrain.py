@@ -146,7 +146,7 @@ def base_minutes(base: Path) -> float | None:
 def resolve_base(path: str | Path) -> Path:
     """A step folder, an exported policy (`acot export`: the base's EMA weights, the form to keep or commit), a run
     folder (its latest step) or `acot pretrain`'s OUT (OUT/train's latest step)."""
-    from acot.training.checkpoint import EXPORTED, latest_checkpoint
+    from acot.checkpoints import EXPORTED, latest_checkpoint
 
     path = Path(path)
     if (path / "train_state.json").is_file() or all((path / f).is_file() for f in EXPORTED):

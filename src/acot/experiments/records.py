@@ -57,7 +57,7 @@ def base_fingerprint(checkpoint: Path) -> str:
     from safetensors import SafetensorError
     from safetensors.torch import load_file
 
-    from acot.training.checkpoint import CheckpointError, weights_file
+    from acot.checkpoints import CheckpointError, weights_file
 
     try:
         weights = weights_file(checkpoint, "ema")

@@ -23,8 +23,8 @@ from pathlib import Path
 import numpy as np
 from safetensors.torch import load_file, save_file
 
+from acot.checkpoints import check_checkpoint, resolve_policy_path
 from acot.data.transforms import REFERENCE_STATS_KEY
-from acot.training.checkpoint import check_checkpoint, resolve_policy_path
 
 
 def _new_folder(out: str | Path) -> Path:

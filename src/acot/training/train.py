@@ -20,6 +20,7 @@ import torch
 import torch.distributed as dist
 from tqdm import tqdm
 
+from acot.checkpoints import check_state_fits, latest_checkpoint
 from acot.config import ModelConfig, SizeName, make_config
 from acot.data.dataset import DataConfig, check_stats_meta, collate, default_stats_path, norm_mode_for
 from acot.data.mixture import MixtureDataset
@@ -28,7 +29,7 @@ from acot.data.transforms import Normalizer
 from acot.models import ACoTPolicy
 from acot.models.flow import sample_time
 from acot.models.weights import load_pretrained
-from acot.training.checkpoint import check_state_fits, latest_checkpoint, load_training_state, save_checkpoint
+from acot.training.checkpoint import load_training_state, save_checkpoint
 from acot.training.distributed import Replicated, Sharded, init_distributed
 from acot.training.memory import enable_gradient_checkpointing
 from acot.training.metrics import MetricsLogger
