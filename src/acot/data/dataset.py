@@ -21,6 +21,7 @@ import torch
 from acot.config import ModelConfig
 from acot.data.pipeline import InputTransform, pad_to
 from acot.data.reader import LeRobotDataset
+from acot.data.sampling import sampling_probs
 from acot.data.transforms import (
     AUGMENT_STYLES,
     PROMPT_STYLES,
@@ -145,11 +146,7 @@ def check_weights(weights: tuple[float, ...], roots: tuple[str, ...]) -> None:
         raise ValueError(f"DataConfig.weights has {len(weights)} entries {list(weights)} for {len(roots)} "
                          f"datasets {list(roots)}: give one per --data.root, or none (proportional to frame "
                          "counts)")  # fmt: skip
-    w = np.asarray(weights, dtype=np.float64)
-    if not np.isfinite(w).all() or (w < 0).any():
-        raise ValueError(f"DataConfig.weights must be finite and >= 0, got {list(weights)}")
-    if w.sum() == 0:
-        raise ValueError(f"DataConfig.weights are all zero ({list(weights)}): no dataset would be sampled")
+    sampling_probs(weights, "DataConfig.weights")
 
 
 def _camera_map(cameras: dict[str, str], model: ModelConfig, ds: LeRobotDataset) -> dict[str, str]:

@@ -15,6 +15,16 @@ import numpy as np
 import torch
 
 
+def sampling_probs(weights: Sequence[float], name: str = "weights") -> np.ndarray:
+    """Sampling weights of any scale -> probabilities summing to 1; NAME names them in the errors."""
+    w = np.asarray(weights, dtype=np.float64)
+    if not np.isfinite(w).all() or (w < 0).any():
+        raise ValueError(f"{name} must be finite and >= 0, got {list(weights)}")
+    if w.sum() == 0:
+        raise ValueError(f"{name} are all zero ({list(weights)}): no dataset would be sampled")
+    return w / w.sum()
+
+
 def step_generator(seed: int, step: int) -> torch.Generator:
     return torch.Generator().manual_seed(seed * 1_000_003 + step)
 
@@ -46,13 +56,11 @@ class WeightedBatches(torch.utils.data.Sampler):
                  stop: int, part: slice = slice(None)):  # fmt: skip
         if len(sizes) != len(weights):
             raise ValueError(f"{len(weights)} weights for {len(sizes)} datasets")
-        w = np.asarray(weights, dtype=np.float64)
-        if not np.isfinite(w).all() or (w < 0).any() or w.sum() == 0:
-            raise ValueError(f"weights must be finite, >= 0 and not all zero, got {list(weights)}")
-        empty = [i for i, (n, p) in enumerate(zip(sizes, w, strict=True)) if n <= 0 and p > 0]
+        probs = sampling_probs(weights)
+        empty = [i for i, (n, p) in enumerate(zip(sizes, probs, strict=True)) if n <= 0 and p > 0]
         if empty:
             raise ValueError(f"datasets {empty} have weight but no frames (sizes {list(sizes)})")
-        self.probs = torch.from_numpy(w / w.sum())
+        self.probs = torch.from_numpy(probs)
         self.sizes = torch.tensor(list(sizes), dtype=torch.float64)
         self.offsets = torch.tensor(np.concatenate([[0], np.cumsum(sizes)[:-1]]), dtype=torch.int64)
         self.batch, self.seed, self.start, self.stop, self.part = batch, seed, start, stop, part
