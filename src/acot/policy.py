@@ -30,16 +30,13 @@ from acot.data.dataset import collate_observations
 from acot.data.pipeline import InputTransform, OutputTransform
 from acot.data.transforms import prompt_style_of, to_delta
 from acot.models import ACoTPolicy
-from acot.models.rtc import RTCConfig, RTCRequest, resample
+from acot.models.rtc import INFERENCE_DELAY, PREV_ACTIONS, RTCConfig, RTCRequest, check_rtc_fields, resample
 
 
 class Policy(Protocol):
     metadata: dict
 
     def infer(self, frame: dict) -> dict: ...
-
-
-RTC_KEYS = ("prev_actions", "inference_delay")
 
 
 class RTCPrefix(NamedTuple):
@@ -122,20 +119,12 @@ class CheckpointPolicy:
     def _rtc_prefix(self, frame: dict, state: np.ndarray | None) -> RTCPrefix | None:
         """prev_actions / inference_delay (dataset action space) -> the model's space, as training's targets were
         made: deltas against this frame's state, normalized; None when the frame carries neither."""
-        given = [k for k in RTC_KEYS if frame.get(k) is not None]
-        if not given:
+        prev = frame.get(PREV_ACTIONS)
+        prev = prev if prev is None or isinstance(prev, np.ndarray) else np.asarray(prev, dtype=np.float64)
+        fields = check_rtc_fields(prev, frame.get(INFERENCE_DELAY), self.cfg.head.horizon, self.outputs.action_dim)
+        if fields is None:
             return None
-        if len(given) == 1:
-            raise ValueError(f"{given[0]!r} needs {[k for k in RTC_KEYS if k not in given][0]!r} too")
-        prev = np.asarray(frame["prev_actions"], dtype=np.float64)
-        delay, adim, horizon = frame["inference_delay"], self.outputs.action_dim, self.cfg.head.horizon
-        if prev.ndim != 2 or not 1 <= prev.shape[0] <= horizon or prev.shape[1] != adim:
-            raise ValueError(f"'prev_actions' must be (t, {adim}) with 1 <= t <= {horizon}, got {prev.shape}")
-        if not np.isfinite(prev).all():
-            raise ValueError("'prev_actions' contains NaN or infinite values")
-        if isinstance(delay, bool | np.bool_) or not isinstance(delay, int | np.integer) or not 0 <= delay <= len(prev):
-            raise ValueError(f"'inference_delay' must be an integer in [0, {len(prev)}] (the steps of prev_actions), "
-                             f"got {delay!r:.40}")  # fmt: skip
+        prev, delay = fields[0].astype(np.float64), fields[1]
         ref = resample(torch.from_numpy(prev), self.cfg.head.shift, self.cfg.reference.shift).numpy()
         out = self.outputs
         keys = (out.action_key, out.normalizer.reference_key(out.action_key))

@@ -28,11 +28,39 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 
 from acot.models.flow import RTC_SCHEDULES, rtc_prefix_weights
 
 RTC_REFERENCES = ("head_only", "ear_and_head")
+# A request's real-time chunking fields (a frame for CheckpointPolicy, a request to `acot serve`).
+PREV_ACTIONS, INFERENCE_DELAY = "prev_actions", "inference_delay"
+
+
+def check_rtc_fields(prev, delay, steps: int, action_dim: int) -> tuple[np.ndarray, int] | None:
+    """A request's prev_actions / inference_delay, checked -> (prev "t a" array, delay), or None when it carries
+    neither: both or neither; prev a numeric (t, action_dim) array with 1 <= t <= steps, finite; the delay an
+    integer in [0, t]."""
+    if prev is None and delay is None:
+        return None
+    if prev is None or delay is None:
+        given, other = (PREV_ACTIONS, INFERENCE_DELAY) if delay is None else (INFERENCE_DELAY, PREV_ACTIONS)
+        raise ValueError(f"{given!r} needs {other!r} too (both or neither)")
+    want = f"a numeric (t, {action_dim}) array with 1 <= t <= {steps}"
+    if not isinstance(prev, np.ndarray):
+        raise ValueError(f"{PREV_ACTIONS!r} must be {want}, got {type(prev).__name__}")
+    if prev.dtype.kind not in "iuf" or prev.ndim != 2 or not 1 <= prev.shape[0] <= steps or prev.shape[1] != action_dim:
+        raise ValueError(f"{PREV_ACTIONS!r} must be {want}, got {prev.dtype} {prev.shape}")
+    if prev.dtype.kind == "f" and not np.isfinite(prev).all():
+        raise ValueError(f"{PREV_ACTIONS!r} contains NaN or infinite values")
+    t = prev.shape[0]
+    if isinstance(delay, bool | np.bool_) or not isinstance(delay, int | np.integer) or not 0 <= delay <= t:
+        raise ValueError(f"{INFERENCE_DELAY!r} must be an integer in [0, {t}] (the steps of {PREV_ACTIONS!r}), "
+                         f"got {delay!r:.40}")  # fmt: skip
+    return prev, int(delay)
+
+
 RTC_JACOBIANS = ("identity", "model")
 
 

@@ -18,9 +18,10 @@ import re
 
 import numpy as np
 
+from acot.models.rtc import INFERENCE_DELAY, PREV_ACTIONS, check_rtc_fields
+
 SEED_KEY = "seed"
 MAX_SEED = 2**63
-PREV_ACTIONS, INFERENCE_DELAY = "prev_actions", "inference_delay"
 
 
 class FrameChecker:
@@ -78,32 +79,16 @@ class FrameChecker:
         return {k: frame[k] for k in self.frame_keys} | self._rtc(request), self._seed(request.get(SEED_KEY))
 
     def _rtc(self, request: dict) -> dict:
-        """The real-time chunking fields, checked ({} when the request carries neither)."""
-        prev, delay = request.get(PREV_ACTIONS), request.get(INFERENCE_DELAY)
-        if prev is None and delay is None:
-            return {}
-        if prev is None or delay is None:
-            given, other = (PREV_ACTIONS, INFERENCE_DELAY) if delay is None else (INFERENCE_DELAY, PREV_ACTIONS)
-            raise ValueError(f"{given!r} needs {other!r} too (both or neither)")
-        want = f"a numeric (t, {self.action_dim}) array with 1 <= t <= {self.action_steps}"
-        actions = prev if isinstance(prev, np.ndarray) else None
+        """The real-time chunking fields, checked ({} when the request carries neither); msgpack's lists of
+        equal-length lists of numbers become an array first."""
+        prev = request.get(PREV_ACTIONS)
         if isinstance(prev, list) and all(
             isinstance(r, list) and all(type(x) in (int, float) for x in r) for r in prev
         ):
-            rows = {len(r) for r in prev}
-            actions = np.asarray(prev, dtype=np.float64) if len(rows) == 1 else None
-        if actions is None:
-            raise ValueError(f"{PREV_ACTIONS!r} must be {want}, got {type(prev).__name__}")
-        if (actions.dtype.kind not in "iuf" or actions.ndim != 2 or not 1 <= actions.shape[0] <= self.action_steps
-                or actions.shape[1] != self.action_dim):  # fmt: skip
-            raise ValueError(f"{PREV_ACTIONS!r} must be {want}, got {actions.dtype} {actions.shape}")
-        if actions.dtype.kind == "f" and not np.isfinite(actions).all():
-            raise ValueError(f"{PREV_ACTIONS!r} contains NaN or infinite values")
-        steps = actions.shape[0]
-        if isinstance(delay, bool | np.bool_) or not isinstance(delay, int | np.integer) or not 0 <= delay <= steps:
-            raise ValueError(f"{INFERENCE_DELAY!r} must be an integer in [0, {steps}] (the steps of {PREV_ACTIONS!r}), "
-                             f"got {delay!r:.40}")  # fmt: skip
-        return {PREV_ACTIONS: actions, INFERENCE_DELAY: int(delay)}
+            if len({len(r) for r in prev}) == 1:
+                prev = np.asarray(prev, dtype=np.float64)
+        fields = check_rtc_fields(prev, request.get(INFERENCE_DELAY), self.action_steps, self.action_dim)
+        return {} if fields is None else {PREV_ACTIONS: fields[0], INFERENCE_DELAY: fields[1]}
 
     def _check_image(self, key: str, image) -> None:
         if not (isinstance(image, np.ndarray) and image.dtype == np.uint8 and image.ndim == 3
