@@ -208,10 +208,10 @@ def train_preset() -> dict:
     training stack, which `acot train`'s workers inherit from a main process that also holds the model)."""
     import dataclasses
 
-    from acot.training.train import TRAIN_PRESETS
+    from acot.training.train import train_preset
 
-    preset = TRAIN_PRESETS["libero"]
-    return {"model": preset.model_config().to_dict(), "data": dataclasses.asdict(preset.data)}
+    preset = train_preset("libero")
+    return {"model": preset.model.to_dict(), "data": dataclasses.asdict(preset.data)}
 
 
 def train_dataset(root: str, preset: dict):

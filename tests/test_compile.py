@@ -175,12 +175,12 @@ def test_checkpoints_of_a_compiled_run_are_the_eager_format(tmp_path):
 
     from acot.cli import main
     from acot.data.dataset import DataConfig
-    from acot.training.train import TrainConfig, train
+    from acot.training.train import TrainConfig, recipe_model, train
     from tests.data.helpers import write_dataset
 
     root = write_dataset(tmp_path / "ds", episodes=2, length=12)
     main(["stats", "--root", str(root), "--delta-mask", "True", "True", "True", "False"])
-    cfg = TrainConfig(model="pi05", size="tiny", data=DataConfig(root=str(root), delta_mask=(True, True, True, False)),
+    cfg = TrainConfig(model=recipe_model("pi05"), data=DataConfig(root=str(root), delta_mask=(True, True, True, False)),
                       steps=2, batch_size=2, save_every=2, log_every=1, device="cpu", tensorboard=False)  # fmt: skip
     runs = {}
     for name, compile in (("eager", False), ("compiled", True)):

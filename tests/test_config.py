@@ -58,14 +58,24 @@ def test_paper_size_parameter_counts_match_the_paper(preset):
 
 
 def test_train_overrides_reach_the_model_config():
-    """`acot train --max-token-len / --head-horizon / --ref-horizon`: 0 keeps the preset's, a value replaces it
-    (a tiny LIBERO prompt with its state is longer than the tiny size's 96 tokens), a negative one is refused."""
-    from acot.training.train import TrainConfig
+    """`acot train tiny --model.max-token-len 160 --model.head.horizon 30 --model.reference.horizon 20`: tyro
+    parses into TrainConfig.model (a tiny LIBERO prompt with its state is longer than the tiny size's 96 tokens);
+    an invalid value is the ModelConfig's own error; an unknown path names itself."""
+    import tyro
+
+    from acot.training.train import TrainConfig, override, train_preset
 
     preset = make_config("acot", "tiny")
-    assert TrainConfig().model_config().max_token_len == preset.max_token_len == 96
-    cfg = TrainConfig(max_token_len=160, head_horizon=30, ref_horizon=20).model_config()
+    assert TrainConfig().model.max_token_len == preset.max_token_len == 96
+    args = ["--model.max-token-len", "160", "--model.head.horizon", "30", "--model.reference.horizon", "20"]
+    cfg = tyro.cli(TrainConfig, default=train_preset("tiny"), args=args).model
     assert (cfg.max_token_len, cfg.head.horizon, cfg.reference.horizon) == (160, 30, 20)
     assert cfg.prefix_len == preset.prefix_len + 64
-    with pytest.raises(ValueError, match="max_token_len must be 0"):
-        TrainConfig(max_token_len=-1)
+    assert cfg == override(train_preset("tiny").model, {"max_token_len": 160, "head.horizon": 30,
+                                                        "reference.horizon": 20})  # fmt: skip
+    with pytest.raises(ValueError, match="max_token_len must be a positive integer"):
+        override(preset, {"max_token_len": -1})
+    with pytest.raises(ValueError, match="no field 'head.horizn'"):
+        override(preset, {"head.horizn": 3})
+    with pytest.raises(TypeError, match="must be a ModelConfig"):
+        TrainConfig(model="acot")

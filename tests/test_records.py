@@ -109,3 +109,27 @@ def test_one_report_holds_one_dataset_and_one_base():
     assert agreed_fingerprints({}) == {"data": None, "base": None}
     with pytest.raises(RecordError, match=r"different base .*'cccccccccccccccc': \['c'\]"):
         agreed_fingerprints(records | {"c": {"key": KEY | {"base": "c" * 16}}})
+
+
+def test_every_committed_record_resolves_to_its_cell_and_model():
+    """Each record under results/research/ is rebuilt from its key: the grid cell of (model, start, recipe, seed)
+    has the record's folder name and key, and the model it trains carries the key's freezing and noise scale."""
+    from pathlib import Path
+
+    from acot.experiments.grid import GridConfig, cell_key, frozen_llm, grid_cell
+
+    records = sorted((Path(__file__).parent.parent / "results" / "research").glob("*.json"))
+    assert len(records) >= 50
+    for path in records:
+        record = json.loads(path.read_text())
+        key = record["key"]
+        recipe = "official" if frozen_llm(key["model"], "official") == key["freeze_llm"] else "trainable"
+        cfg = GridConfig(ref_noise_std=tuple(key["ref_noise_std"]))
+        cell = grid_cell(cfg, key["model"], key["init"], recipe, key["seed"], base="results/base")
+        assert cell.folder == record["cell"] == path.stem
+        assert cell_key(cfg, cell, key["init"], key["data"], key["base"]) == key, path.name
+        model = cell.model_config()
+        assert model.freeze_llm == key["freeze_llm"]
+        if key["ref_noise_std"]:
+            assert model.head_reference.noise_std == tuple(key["ref_noise_std"])
+        assert (model.reference.horizon, model.reference.shift) == (15, 2)  # no record overrides the reference

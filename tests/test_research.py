@@ -12,8 +12,8 @@ import torch
 from safetensors.torch import load_file
 
 from acot.checkpoints import training_seconds
-from acot.config import make_config
-from acot.experiments.cells import Budget
+from acot.config import ModelConfig, make_config
+from acot.experiments.cells import Budget, Cell
 from acot.experiments.grid import GridConfig, grid_cell
 from acot.experiments.grid_run import grid
 from acot.experiments.pretrain import HELD_OUT, PretrainConfig, export_base, pretrain, pretrain_tasks, resolve_base
@@ -50,7 +50,8 @@ def test_base_is_an_ordinary_checkpoint_with_a_measured_budget(base):
     saved = json.loads((out / "budget.json").read_text())
     assert saved["frames"] > 0 and saved["collect_s"] > 0 and saved["train_s"] > 0 and saved["steps"] == 2
     assert saved["tasks"] == ["handle-press-v3", "reach-wall-v3"] and saved["collect_frames_per_s"] > 0
-    assert json.loads((ckpt / "config.json").read_text())["train"]["model"] == "pi05"
+    saved_model = json.loads((ckpt / "config.json").read_text())["model"]
+    assert ModelConfig.from_dict(saved_model) == make_config("pi05")
     assert saved["train_s"] == training_seconds(ckpt)  # the checkpoint's own clock, kept over stopped sessions
     # A rerun reads the finished stages back (nothing is recollected or retrained).
     again = pretrain(PretrainConfig(out=str(out), tasks=tuple(saved["tasks"]), demos=1, steps=2, batch_size=4,
@@ -325,13 +326,11 @@ def test_grid_command_line(tmp_path, capsys):
 
 
 def test_a_measured_noise_scale_reaches_the_noisy_truth_model_only():
-    from acot.experiments.cells import tiny_preset
-
-    measured = dataclasses.replace(tiny_preset((0.5, 0.25)), model="acot_ref_noise")
-    assert measured.model_config().head_reference.noise_std == (0.5, 0.25)
-    preset = dataclasses.replace(tiny_preset(), model="acot_ref_noise").model_config().head_reference
+    measured = Cell("n", "acot_ref_noise", ref_noise_std=(0.5, 0.25)).model_config()
+    assert measured.head_reference.noise_std == (0.5, 0.25)
+    preset = Cell("n", "acot_ref_noise").model_config().head_reference
     assert preset == make_config("acot_ref_noise").head_reference
-    teacher = dataclasses.replace(tiny_preset((0.5,)), model="acot").model_config()
+    teacher = Cell("t", "acot", ref_noise_std=(0.5,)).model_config()
     assert teacher.head_reference.mode == "teacher" and teacher.head_reference.noise_std == ()
 
 

@@ -194,10 +194,10 @@ class ModelConfig:
     # fusion; no norm, residual or positions). "residual": this project's pre-norm residual blocks with RoPE on
     # frame time in the explicit cross-attention and masked padding.
     agp: AGPVariant = "official"
-    image_keys: tuple[str, ...] = ("base_0_rgb", "left_wrist_0_rgb", "right_wrist_0_rgb")
-    action_dim: int = 32
-    state_dim: int = 32
-    max_token_len: int = 200
+    image_keys: tuple[str, ...] = ("base_0_rgb", "left_wrist_0_rgb", "right_wrist_0_rgb")  # the model's cameras
+    action_dim: int = 32  # actions are zero-padded to this width (openpi's 32)
+    state_dim: int = 32  # the state, likewise
+    max_token_len: int = 200  # prompt tokens (pi0.5's prompt ends with the discretized state); longer ones are cut
     agp_num_heads: int = 4  # the official UnifiedAttentionModules use 4
     # The official compute_loss returns L_ref + L_head (its comment says 0.5 / 0.5, the paper's lambdas; the same
     # up to the learning rate).

@@ -277,7 +277,7 @@ def test_a_policy_trained_on_openpi_libero_keys_evaluates_with_repack(tmp_path):
     cli.main(["stats", "--root", root, "--state-key", "state", "--action-key", "actions"])
     cli.main(["train", "tiny", "--data.root", root, "--data.cameras", "base_0_rgb", "image", "wrist_0_rgb",
               "wrist_image", "--data.state-key", "state", "--data.action-key", "actions", "--steps", "2",
-              "--batch-size", "2", "--save-every", "2", "--max-token-len", "160", "--out-dir", run])  # fmt: skip
+              "--batch-size", "2", "--save-every", "2", "--model.max-token-len", "160", "--out-dir", run])  # fmt: skip
     out = str(tmp_path / "eval")
     args = ["eval", run, "--sim", "libero", "--tasks", "libero_spatial/0", "--episodes", "1", "--max-steps", "6",
             "--videos", "0", "--workers", "1", "--image-size", str(SIZE), "--out", out]  # fmt: skip

@@ -11,7 +11,7 @@ from acot.config import ModelConfig, make_config
 from acot.data.dataset import DataConfig
 from acot.models import ACoTPolicy
 from acot.training import checkpoint as ckpt_mod
-from acot.training.train import TrainConfig, train
+from acot.training.train import TrainConfig, recipe_model, train, train_preset
 from tests.data.helpers import write_dataset
 
 
@@ -28,8 +28,7 @@ def DATA_ARGS(dataset) -> list[str]:  # noqa: N802 - the CLI twin of config()'s 
 
 def config(dataset, out, **kw) -> TrainConfig:
     base = TrainConfig(
-        model="acot",
-        size="tiny",
+        model=recipe_model("acot", "tiny"),
         data=DataConfig(root=str(dataset), delta_mask=(True, True, True, False)),
         out_dir=str(out),
         steps=20,
@@ -318,16 +317,15 @@ def test_init_from_a_pi05_checkpoint_writes_a_report(dataset, tmp_path):
 
 
 def test_official_recipe_freezes_the_llm_of_acot_models_only():
-    from acot.training.train import TRAIN_PRESETS
-
-    tiny = TRAIN_PRESETS["tiny"]
-    acot = dataclasses.replace(tiny, model="acot").model_config()
+    acot = train_preset("tiny", "acot").model
     assert acot.freeze_llm and acot.freeze_llm_embedder
-    assert not dataclasses.replace(tiny, model="pi05").model_config().freeze_llm
-    assert not dataclasses.replace(tiny, model="acot", freeze_llm=False).model_config().freeze_llm
-    assert not TRAIN_PRESETS["vlabench"].model_config().freeze_llm_embedder  # official VLABench trains it
-    g1 = TRAIN_PRESETS["agibot_g1"].model_config()
+    assert acot == dataclasses.replace(make_config("acot"), freeze_llm=True)  # nothing else of the preset changes
+    assert not train_preset("tiny", "pi05").model.freeze_llm
+    assert not recipe_model("pi0").freeze_llm
+    assert not train_preset("vlabench").model.freeze_llm_embedder  # official VLABench trains it
+    g1 = train_preset("agibot_g1").model
     assert (g1.head.horizon, g1.reference.horizon, g1.reference.shift) == (30, 30, 2)
+    assert g1.llm == make_config("acot", "paper").llm
     policy = ACoTPolicy(dataclasses.replace(acot, freeze_llm_embedder=False))
     lm = policy.backbone.language_model
     assert lm.embed_tokens.weight.requires_grad

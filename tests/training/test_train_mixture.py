@@ -15,7 +15,7 @@ from acot.cli import main
 from acot.data import LeRobotDataset
 from acot.data.dataset import DataConfig
 from acot.policy import CheckpointPolicy
-from acot.training.train import TrainConfig, train
+from acot.training.train import TrainConfig, recipe_model, train
 from tests.data.helpers import write_keyed_dataset
 
 KEYS = ["--state-key", "observation.state", "robot.state", "--action-key", "action", "robot.action"]
@@ -40,7 +40,7 @@ def config(mixture, out, **kw) -> TrainConfig:
     data = DataConfig(root=(str(a), str(b)), weights=(3.0, 1.0), cameras=CAMERAS,
                       state_key=("observation.state", "robot.state"),
                       action_key=("action", "robot.action"))  # fmt: skip
-    base = TrainConfig(model="acot", size="tiny", data=data, norm_stats=str(stats), out_dir=str(out), steps=6,
+    base = TrainConfig(model=recipe_model("acot"), data=data, norm_stats=str(stats), out_dir=str(out), steps=6,
                        batch_size=4, peak_lr=1e-3, warmup_steps=1, decay_steps=6, save_every=3, log_every=3,
                        device="cpu", tensorboard=False)  # fmt: skip
     return dataclasses.replace(base, **kw)

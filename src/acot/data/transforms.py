@@ -370,7 +370,7 @@ def pad_tokens(ids: list[int], max_len: int, vocab_size: int) -> tuple[np.ndarra
             _WARNED_TRUNCATION = True
             warnings.warn(f"a prompt of {len(ids)} tokens is cut to the model's max_token_len={max_len}: the end of "
                           "the prompt (pi0.5: the state, or the end of the instruction) is lost; raise max_token_len "
-                          "(`acot train --max-token-len N`; warned once per process)", stacklevel=2)  # fmt: skip
+                          "(`acot train --model.max-token-len N`; warned once per process)", stacklevel=2)  # fmt: skip
     ids = ids[:max_len]
     if ids and max(ids) >= vocab_size:
         raise ValueError(f"token id {max(ids)} >= model vocab size {vocab_size}: tokenizer and model do not match")

@@ -13,7 +13,8 @@ from pathlib import Path
 
 from acot.eval.rollout import EvalConfig, evaluate_cached
 from acot.files import read_json, write_json
-from acot.training.train import TRAIN_PRESETS, TrainConfig
+from acot.config import ModelConfig
+from acot.training.train import override, recipe_model, train_preset
 
 
 @dataclass(frozen=True)
@@ -42,36 +43,25 @@ class Cell:
     ref_shift: int = 0
     pad_steps: str = "repeat"  # "mask": steps past the episode end are masked out of the loss
     init_from: str = ""  # a pretrained start (`acot pretrain`'s base checkpoint); "" = from scratch
-    freeze_llm: bool | None = None  # None = the official recipe of the model (TrainConfig.freeze_llm)
-    ref_noise_std: tuple[float, ...] = ()  # acot_ref_noise only: its noise scale instead of the preset's
+    freeze_llm: bool | None = None  # None = the official recipe of the model (recipe_model)
+    # acot_ref_noise only (the noisy_truth head reference): its noise scale instead of the preset's, e.g. the EAR
+    # error measured for the model at hand (`acot action-errors`, last column)
+    ref_noise_std: tuple[float, ...] = ()
 
     @property
     def folder(self) -> str:
         return f"{self.name}_seed{self.seed}"
 
-
-@dataclass(frozen=True)
-class NoiseScaleTrainConfig(TrainConfig):
-    """A TrainConfig whose noisy_truth head reference (acot_ref_noise) has another noise scale than the preset's:
-    the EAR error measured for the model at hand (`acot action-errors`, last column)."""
-
-    ref_noise_std: tuple[float, ...] = ()
-
-    def model_config(self):
-        cfg = super().model_config()
-        if cfg.head_reference.mode != "noisy_truth" or not self.ref_noise_std:
-            return cfg
-        ref = dataclasses.replace(cfg.head_reference, noise_std=tuple(self.ref_noise_std))
-        return dataclasses.replace(cfg, head_reference=ref)
-
-
-def tiny_preset(ref_noise_std: tuple[float, ...] = ()) -> TrainConfig:
-    """The `tiny` train preset; with a noise scale, as a NoiseScaleTrainConfig."""
-    tiny = TRAIN_PRESETS["tiny"]
-    if not ref_noise_std:
-        return tiny
-    fields = {f.name: getattr(tiny, f.name) for f in dataclasses.fields(tiny)}
-    return NoiseScaleTrainConfig(**fields, ref_noise_std=tuple(ref_noise_std))
+    def model_config(self) -> ModelConfig:
+        """The model this cell trains: its preset at the tiny size as the official recipe trains it
+        (recipe_model), with the cell's reference, freezing and noise-scale changes."""
+        cfg = recipe_model(self.model, "tiny")
+        changes = {f"reference.{k}": v for k, v in (("horizon", self.ref_horizon), ("shift", self.ref_shift)) if v}
+        if self.freeze_llm is not None:
+            changes["freeze_llm"] = self.freeze_llm
+        if self.ref_noise_std and cfg.head_reference.mode == "noisy_truth":
+            changes["head_reference.noise_std"] = tuple(self.ref_noise_std)
+        return override(cfg, changes)
 
 
 def ensure_dataset(root: Path, tasks: tuple[str, ...], episodes: int, workers: int, progress: bool) -> Path:
@@ -121,10 +111,8 @@ def train_cell(cell: Cell, data: Path, out: Path, budget: Budget, progress: bool
     if finished(last, budget.steps):
         return last
     cfg = dataclasses.replace(
-        tiny_preset(cell.ref_noise_std),
-        model=cell.model,
-        ref_horizon=cell.ref_horizon,
-        ref_shift=cell.ref_shift,
+        train_preset("tiny", cell.model),
+        model=cell.model_config(),
         data=DataConfig(root=str(data), pad_steps=cell.pad_steps),
         out_dir=str(run),
         steps=budget.steps,
@@ -137,7 +125,6 @@ def train_cell(cell: Cell, data: Path, out: Path, budget: Budget, progress: bool
         seed=cell.seed,
         resume=last is not None,
         init_from=cell.init_from,
-        freeze_llm=cell.freeze_llm,
     )
     return Path(train(cfg, progress=progress)["checkpoint"])
 

@@ -30,18 +30,10 @@ from acot.data.transforms import FeatureStats, Normalizer
 from acot.files import read_json
 from acot.models import ACoTPolicy
 from acot.training.export import _new_folder, _publish
-from acot.training.train import TrainConfig
+from acot.training.train import override, recipe_model
 
-# ACoTConfig fields that decide the model -> the TrainConfig fields of `acot train` with the same meaning.
-MODEL_FIELDS = {
-    "preset": "model",
-    "size": "size",
-    "head_horizon": "head_horizon",
-    "ref_horizon": "ref_horizon",
-    "ref_shift": "ref_shift",
-    "freeze_llm": "freeze_llm",
-    "train_llm_embedder": "train_llm_embedder",
-}
+# ACoTConfig fields that decide the model (LeRobot's flat `--policy.*` options; 0 / None = the preset's).
+MODEL_FIELDS = ("preset", "size", "head_horizon", "ref_horizon", "ref_shift", "freeze_llm", "train_llm_embedder")
 STATE_KEY, ACTION_KEY = "observation.state", "action"
 # LeRobot's NormalizationMode values -> this project's Normalizer modes (the two both implement).
 NORM_MODES = {"MEAN_STD": "mean_std", "QUANTILES": "quantile"}
@@ -53,12 +45,20 @@ class LeRobotCheckpointError(ValueError):
 
 
 def model_config_of(fields: dict) -> ModelConfig:
-    """ACoTConfig fields (the object's or its config.json's) -> the ModelConfig, by the same derivation as
-    `acot train` (TrainConfig.model_config)."""
+    """ACoTConfig fields (the object's or its config.json's) -> the ModelConfig: the preset as `acot train --model
+    PRESET` starts from it (recipe_model), with the options set to other than 0 / None replacing its fields."""
     missing = sorted(set(MODEL_FIELDS) - set(fields))
     if missing:
         raise LeRobotCheckpointError(f"acot policy config lacks {missing}")
-    return TrainConfig(**{ours: fields[theirs] for theirs, ours in MODEL_FIELDS.items()}).model_config()
+    for name in ("head_horizon", "ref_horizon", "ref_shift"):
+        if not isinstance(fields[name], int) or fields[name] < 0:
+            raise ValueError(f"ACoTConfig.{name} must be 0 (the preset's) or positive, got {fields[name]!r}")
+    paths = {"head_horizon": "head.horizon", "ref_horizon": "reference.horizon", "ref_shift": "reference.shift"}
+    changes = {path: fields[name] for name, path in paths.items() if fields[name]}
+    if fields["freeze_llm"] is not None:
+        changes["freeze_llm"] = bool(fields["freeze_llm"])
+    changes["freeze_llm_embedder"] = not fields["train_llm_embedder"]
+    return override(recipe_model(fields["preset"], fields["size"]), changes)
 
 
 _NOT_FOUND = "file not found: not a LeRobot pretrained_model folder"

@@ -13,6 +13,7 @@ import json
 import math
 import os
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -35,16 +36,39 @@ from acot.training.memory import enable_gradient_checkpointing
 from acot.training.metrics import MetricsLogger
 
 
+def recipe_model(name: str, size: SizeName = "tiny") -> ModelConfig:
+    """The model preset NAME at SIZE as the official recipes train it: the VLM's Gemma LLM and its token embedding
+    frozen for ACoT models (every official acot_* preset), trained for pi0.5 / pi0 (openpi's baselines). SigLIP, its
+    projector and the experts always train. `acot train --model NAME` starts from this."""
+    cfg = make_config(name, size)
+    return dataclasses.replace(cfg, freeze_llm=cfg.uses_agp)
+
+
+def override(cfg, changes: dict[str, object]):
+    """CFG (a frozen dataclass) with the fields at dotted paths replaced, e.g. {"head.horizon": 30}: the same paths
+    as the command line's `--model.head.horizon 30`. An unknown path is a ValueError naming it."""
+    for path, value in changes.items():
+        *parents, leaf = path.split(".")
+        chain = [cfg]
+        for name in parents:
+            if not dataclasses.is_dataclass(chain[-1]) or not hasattr(chain[-1], name):
+                raise ValueError(f"{type(cfg).__name__} has no field {path!r}")
+            chain.append(getattr(chain[-1], name))
+        if not dataclasses.is_dataclass(chain[-1]) or leaf not in {f.name for f in dataclasses.fields(chain[-1])}:
+            raise ValueError(f"{type(cfg).__name__} has no field {path!r}")
+        new = dataclasses.replace(chain[-1], **{leaf: value})
+        for parent, name in zip(reversed(chain[:-1]), reversed(parents), strict=True):
+            new = dataclasses.replace(parent, **{name: new})
+        cfg = new
+    return cfg
+
+
 @dataclass(frozen=True)
 class TrainConfig:
-    model: str = "acot"  # a model preset (acot presets)
-    size: SizeName = "tiny"
-    head_horizon: int = 0  # 0 = the model preset's (10); the real-robot presets use 30 (absolute joints)
-    ref_horizon: int = 0  # 0 = the preset's EAR reference horizon (15); the paper's Table "reference ablation"
-    ref_shift: int = 0  # 0 = the preset's EAR reference shift (2)
-    # 0 = the size's prompt length (tiny 96 tokens, pi0 48; paper 200). Longer prompts are cut, and pi0.5's prompt
-    # ends with the state: a tiny LIBERO prompt (instruction + 8-dim state) needs about 160.
-    max_token_len: int = 0
+    # The model: a preset (`acot presets`) as the official recipe trains it (recipe_model), any field overridable,
+    # e.g. `--model.head.horizon 30`, `--model.max-token-len 160` (a tiny LIBERO prompt with its state needs about
+    # 160 tokens), `--model.freeze-llm` / `--model.no-freeze-llm`, `--model.no-freeze-llm-embedder`.
+    model: ModelConfig = field(default_factory=lambda: recipe_model("acot", "tiny"))
     data: DataConfig = field(default_factory=DataConfig)
     norm_stats: str = ""  # "" = <dataset>/meta/acot_norm_stats.json (written by `acot stats`)
     out_dir: str = "runs/acot"
@@ -57,11 +81,6 @@ class TrainConfig:
     weight_decay: float = 1e-10
     grad_clip: float = 1.0
     ema_decay: float = 0.999
-    # None = the official recipe: the VLM's Gemma LLM frozen for ACoT models (every official acot_* preset),
-    # trained for pi0.5 / pi0 (openpi's baselines). SigLIP, its projector and the experts always train.
-    freeze_llm: bool | None = None
-    # With a frozen LLM, keep its token embedding trainable (the official VLABench and Go-1 wipe / pour presets).
-    train_llm_embedder: bool = False
     freeze_vision: bool = False  # freeze the SigLIP tower (its projector still trains)
     seed: int = 0  # model initialization, data order and augmentation
     save_every: int = 500  # steps between checkpoints
@@ -83,54 +102,61 @@ class TrainConfig:
     init_from: str = ""
 
     def __post_init__(self) -> None:
+        if not isinstance(self.model, ModelConfig):
+            raise TypeError(f"TrainConfig.model must be a ModelConfig (e.g. recipe_model('acot')), got "
+                            f"{type(self.model).__name__}")  # fmt: skip
         for name in ("steps", "batch_size", "decay_steps", "save_every", "log_every"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"TrainConfig.{name} must be positive, got {getattr(self, name)}")
-        for name in ("head_horizon", "ref_horizon", "ref_shift", "max_token_len"):
-            if getattr(self, name) < 0:
-                raise ValueError(f"TrainConfig.{name} must be 0 (the preset's) or positive, got {getattr(self, name)}")
         if not 0 <= self.ema_decay < 1:
             raise ValueError(f"TrainConfig.ema_decay must be in [0, 1), got {self.ema_decay}")
 
-    def model_config(self) -> ModelConfig:
-        cfg = make_config(self.model, self.size)
-        if self.head_horizon:
-            cfg = dataclasses.replace(cfg, head=dataclasses.replace(cfg.head, horizon=self.head_horizon))
-        ref = {k: v for k, v in (("horizon", self.ref_horizon), ("shift", self.ref_shift)) if v}
-        if ref:
-            cfg = dataclasses.replace(cfg, reference=dataclasses.replace(cfg.reference, **ref))
-        if self.max_token_len:
-            cfg = dataclasses.replace(cfg, max_token_len=self.max_token_len)
-        freeze = cfg.uses_agp if self.freeze_llm is None else self.freeze_llm
-        return dataclasses.replace(cfg, freeze_llm=freeze, freeze_llm_embedder=not self.train_llm_embedder)
+    def to_json(self) -> dict:
+        """The training settings as a checkpoint's config.json keeps them ("train"); the model is its own entry."""
+        data = dataclasses.asdict(self)
+        del data["model"]
+        return data
 
 
-def _paper(steps: int, use_state: bool, **kw) -> TrainConfig:
+def _paper(model: str, steps: int, use_state: bool, horizon: int = 0, train_llm_embedder: bool = False) -> TrainConfig:
     """The paper's recipe (Sec. 4.1): peak 5e-5, 10K warm-up, EMA 0.999, global batch 128, bf16 on GPUs."""
-    return TrainConfig(
-        size="paper",
-        steps=steps,
-        batch_size=128,
-        warmup_steps=10_000,
-        decay_steps=10_000,
-        final_lr=5e-5,
-        data=DataConfig(use_state=use_state),
-        num_workers=8,
-        **kw,
-    )
+    m = recipe_model(model, "paper")
+    if horizon:
+        m = override(m, {"head.horizon": horizon, "reference.horizon": horizon})
+    if train_llm_embedder:
+        m = override(m, {"freeze_llm_embedder": False})
+    return TrainConfig(model=m, steps=steps, batch_size=128, warmup_steps=10_000, decay_steps=10_000, final_lr=5e-5,
+                       data=DataConfig(use_state=use_state), num_workers=8)  # fmt: skip
 
 
-# The paper's appendix Table "training details", plus the CPU preset of the project's default benchmark.
-TRAIN_PRESETS: dict[str, TrainConfig] = {
-    "libero": _paper(40_000, use_state=False),  # delta EEF, H=10, no state
-    "libero_plus": _paper(100_000, use_state=False),
-    "vlabench": _paper(60_000, use_state=True, train_llm_embedder=True),  # absolute EEF with state
+def _tiny(model: str) -> TrainConfig:
+    return TrainConfig(model=recipe_model(model, "tiny"), steps=2000, batch_size=32, peak_lr=5e-4, warmup_steps=100,
+                       decay_steps=2000, final_lr=5e-5, save_every=500)  # fmt: skip
+
+
+# The paper's appendix Table "training details", plus the CPU preset of the project's default benchmark; each a
+# function of the model preset (`acot train PRESET --model NAME`).
+TRAIN_PRESETS: dict[str, tuple[str, Callable[[str], TrainConfig]]] = {
+    "libero": ("LIBERO: delta EEF, H=10, no state, 40k steps", lambda m: _paper(m, 40_000, use_state=False)),
+    "libero_plus": ("LIBERO-Plus: 100k steps", lambda m: _paper(m, 100_000, use_state=False)),
+    "vlabench": ("VLABench: absolute EEF with state, the token embedding trained",
+                 lambda m: _paper(m, 60_000, use_state=True, train_llm_embedder=True)),
     # Real robots (official acot_go1_* / acot_agilex_*): head and reference both 30 steps (shifts 1 and 2).
-    "agibot_g1": _paper(50_000, use_state=True, head_horizon=30, ref_horizon=30),  # absolute joints, 22-DoF
-    "agilex": _paper(50_000, use_state=True, head_horizon=30, ref_horizon=30),  # absolute joints, 14-DoF
-    "tiny": TrainConfig(size="tiny", steps=2000, batch_size=32, peak_lr=5e-4, warmup_steps=100, decay_steps=2000,
-                        final_lr=5e-5, save_every=500),
+    "agibot_g1": ("AgiBot G1: absolute joints, 22-DoF, head and reference 30 steps",
+                  lambda m: _paper(m, 50_000, use_state=True, horizon=30)),
+    "agilex": ("AgileX: absolute joints, 14-DoF, head and reference 30 steps",
+               lambda m: _paper(m, 50_000, use_state=True, horizon=30)),
+    "tiny": ("the tiny size on two CPU cores (the quickstart's budget)", _tiny),
 }  # fmt: skip
+
+
+def train_preset(name: str, model: str = "acot") -> TrainConfig:
+    """The train preset NAME (TRAIN_PRESETS) for the model preset MODEL."""
+    if name not in TRAIN_PRESETS:
+        raise ValueError(f"unknown train preset {name!r}; known: {', '.join(TRAIN_PRESETS)}")
+    return TRAIN_PRESETS[name][1](model)
+
+
 # LIBERO's actions in the LeRobot-format LIBERO dataset are already deltas, so its delta mask stays empty; set
 # `--data.delta-mask` for datasets that store absolute EEF poses.
 
@@ -156,7 +182,7 @@ def _device(name: str) -> torch.device:
 
 def build_policy(cfg: TrainConfig) -> ACoTPolicy:
     torch.manual_seed(cfg.seed)
-    policy = ACoTPolicy(cfg.model_config())
+    policy = ACoTPolicy(cfg.model)
     if cfg.freeze_vision:
         policy.backbone.paligemma.vision_tower.requires_grad_(False)
     return policy
@@ -223,7 +249,7 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
         ema = layout.load(state, optimizer)
         scheduler.load_state_dict(state["scheduler"])
         start, before_s = state["step"], state["train_s"]
-    config_json = {"model": policy.cfg.to_dict(), "train": dataclasses.asdict(cfg), "inputs": dataset.inputs_spec()}
+    config_json = {"model": policy.cfg.to_dict(), "train": cfg.to_json(), "inputs": dataset.inputs_spec()}
     out_dir.mkdir(parents=True, exist_ok=True)
     local = cfg.batch_size // world
     mine = slice(rank * local, (rank + 1) * local)
