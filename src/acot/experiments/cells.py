@@ -11,9 +11,9 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from acot.config import ModelConfig
 from acot.eval.rollout import EvalConfig, evaluate_cached
 from acot.files import read_json, write_json
-from acot.config import ModelConfig
 from acot.training.train import override, recipe_model, train_preset
 
 
