@@ -16,6 +16,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Literal
 
 import torch
 import torch.distributed as dist
@@ -34,6 +35,7 @@ from acot.training.checkpoint import load_training_state, save_checkpoint
 from acot.training.distributed import Replicated, Sharded, init_distributed
 from acot.training.memory import enable_gradient_checkpointing
 from acot.training.metrics import MetricsLogger
+from acot.types import ActionTargets
 
 
 def recipe_model(name: str, size: SizeName = "tiny") -> ModelConfig:
@@ -80,7 +82,17 @@ class TrainConfig:
     final_lr: float = 5e-6
     weight_decay: float = 1e-10
     grad_clip: float = 1.0
+    # EMA of the trainable weights (frozen ones are their own average); 0 = none: checkpoints' EMA file then holds
+    # the weights themselves, and no EMA copy is kept in memory.
     ema_decay: float = 0.999
+    # Micro-batches per step: each rank's share of the batch is cut into GRAD_ACCUM equal parts run one after the
+    # other, their gradients summed (the loss is a per-sample mean, so the update is the whole batch's within fp32
+    # rounding); activation memory is that of one part.
+    grad_accum: int = 1
+    # How frozen weights are stored: "auto" = bfloat16 on CUDA (whose bf16 autocast computes with them in bf16
+    # anyway), float32 elsewhere; "bfloat16" on CPU runs the step under CPU bf16 autocast. Trainable weights,
+    # their gradients and AdamW state stay float32.
+    frozen_dtype: Literal["auto", "float32", "bfloat16"] = "auto"
     freeze_vision: bool = False  # freeze the SigLIP tower (its projector still trains)
     seed: int = 0  # model initialization, data order and augmentation
     save_every: int = 500  # steps between checkpoints
@@ -105,7 +117,7 @@ class TrainConfig:
         if not isinstance(self.model, ModelConfig):
             raise TypeError(f"TrainConfig.model must be a ModelConfig (e.g. recipe_model('acot')), got "
                             f"{type(self.model).__name__}")  # fmt: skip
-        for name in ("steps", "batch_size", "decay_steps", "save_every", "log_every"):
+        for name in ("steps", "batch_size", "decay_steps", "save_every", "log_every", "grad_accum"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"TrainConfig.{name} must be positive, got {getattr(self, name)}")
         if not 0 <= self.ema_decay < 1:
@@ -180,6 +192,40 @@ def _device(name: str) -> torch.device:
     return torch.device(name)
 
 
+def frozen_dtype(cfg: TrainConfig, device: torch.device) -> torch.dtype:
+    if cfg.frozen_dtype == "auto":
+        return torch.bfloat16 if device.type == "cuda" else torch.float32
+    return getattr(torch, cfg.frozen_dtype)
+
+
+def store_frozen(policy: torch.nn.Module, dtype: torch.dtype) -> int:
+    """Frozen floating parameters stored in DTYPE (trainable ones untouched) -> the number converted."""
+    n = 0
+    for p in policy.parameters():
+        if not p.requires_grad and p.dtype.is_floating_point and p.dtype != dtype:
+            p.data = p.data.to(dtype)
+            n += 1
+    return n
+
+
+def micro_batches(obs, targets, tensors: list[torch.Tensor], parts: int):
+    """The batch (and its per-sample noise / times) cut into PARTS equal slices along the batch dim."""
+    if parts == 1:
+        yield obs, targets, tensors
+        return
+    size = obs.batch_size // parts
+
+    def cut(x, i):
+        return None if x is None else x[i * size : (i + 1) * size]
+
+    for i in range(parts):
+        dims = targets.dim_mask
+        yield (obs.map(lambda x, i=i: cut(x, i)),
+               ActionTargets(cut(targets.actions, i), cut(targets.actions_valid, i), cut(targets.reference, i),
+                             cut(targets.reference_valid, i), dims if dims is None or dims.ndim == 1 else cut(dims, i)),
+               [cut(x, i) for x in tensors])  # fmt: skip
+
+
 def build_policy(cfg: TrainConfig) -> ACoTPolicy:
     torch.manual_seed(cfg.seed)
     policy = ACoTPolicy(cfg.model)
@@ -196,8 +242,9 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
     """
     clock = time.perf_counter()  # this session's training wall-clock, setup included
     rank, world = init_distributed()
-    if cfg.batch_size % world:
-        raise ValueError(f"batch_size={cfg.batch_size} is not divisible by the {world} processes")
+    if cfg.batch_size % (world * cfg.grad_accum):
+        raise ValueError(f"batch_size={cfg.batch_size} is not divisible by the {world} processes x grad_accum="
+                         f"{cfg.grad_accum} micro-batches")  # fmt: skip
     device = _device(cfg.device)
     if device.type == "cuda" and world > 1:
         device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")))
@@ -229,6 +276,9 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
         from acot.models.compile import compile_for_training
 
         compile_for_training(policy, per_layer=cfg.fsdp, backend=cfg.compile_backend)
+    stored = frozen_dtype(cfg, device)
+    if stored != torch.float32:
+        store_frozen(policy, stored)
     layout = (Sharded(policy, device, world, mixed_bf16=device.type == "cuda") if cfg.fsdp
               else Replicated(policy, device, world))  # fmt: skip
     params = [p for p in policy.parameters() if p.requires_grad]
@@ -241,12 +291,16 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
         eps=1e-8,
     )
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lr_lambda(cfg))
-    ema = {k: v.detach().clone() for k, v in policy.state_dict().items()}
+    # The EMA follows what training changes: trainable parameters and buffers (a frozen weight is its own average,
+    # so its EMA is read from the model when a checkpoint is written).
+    frozen = {n for n, p in policy.named_parameters() if not p.requires_grad}
+    tracked = [] if cfg.ema_decay == 0 else [k for k in policy.state_dict() if k not in frozen]
+    ema = {k: v.detach().clone() for k, v in policy.state_dict().items() if k in set(tracked)}
     start, before_s = 0, 0.0  # before_s: the wall-clock of the sessions before this one (None: not recorded)
     if resume_from is not None:
         state = load_training_state(resume_from)
         check_state_fits(policy.state_dict(), state["model"], str(resume_from / "model.safetensors"))
-        ema = layout.load(state, optimizer)
+        ema = {k: v for k, v in layout.load(state, optimizer).items() if k in ema}
         scheduler.load_state_dict(state["scheduler"])
         start, before_s = state["step"], state["train_s"]
     config_json = {"model": policy.cfg.to_dict(), "train": cfg.to_json(), "inputs": dataset.inputs_spec()}
@@ -263,7 +317,10 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
     forward = layout.forward
     metrics = MetricsLogger(out_dir, cfg.tensorboard, cfg.wandb, config_json, start) if rank == 0 else None
     losses, last = [], None
-    autocast = torch.autocast("cuda", dtype=torch.bfloat16) if device.type == "cuda" else contextlib.nullcontext()
+    if device.type == "cuda" or stored == torch.bfloat16:
+        autocast = torch.autocast(device.type, dtype=torch.bfloat16)
+    else:
+        autocast = contextlib.nullcontext()
     bar = tqdm(total=cfg.steps, initial=start, disable=not progress or rank > 0, desc="train", dynamic_ncols=True)
     m = policy.cfg
     tick, seen = time.perf_counter(), 0
@@ -274,10 +331,17 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
         t = sample_time(cfg.batch_size, generator=g)[mine].to(device)
         noise = torch.randn(cfg.batch_size, m.head.horizon, m.action_dim, generator=g)[mine].to(device)
         ref_noise = torch.randn(cfg.batch_size, m.reference.horizon, m.action_dim, generator=g)[mine].to(device)
-        with autocast:
-            out = forward(obs, targets, noise=noise, ref_noise=ref_noise, time=t)
         optimizer.zero_grad(set_to_none=True)
-        out["loss"].backward()
+        logged = torch.zeros(3, device=device)
+        for i, (o, tg, (n, rn, tt)) in enumerate(micro_batches(obs, targets, [noise, ref_noise, t], cfg.grad_accum)):
+            last_part = i == cfg.grad_accum - 1
+            # DDP all-reduces once per step, in the last micro-batch's backward.
+            sync = contextlib.nullcontext() if last_part or not hasattr(forward, "no_sync") else forward.no_sync()
+            with sync:
+                with autocast:
+                    out = forward(o, tg, noise=n, ref_noise=rn, time=tt)
+                (out["loss"] / cfg.grad_accum if cfg.grad_accum > 1 else out["loss"]).backward()
+            logged += torch.stack([out["loss"], out["loss_head"], out["loss_ref"]]).detach().float() / cfg.grad_accum
         grad_norm = torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
         if hasattr(grad_norm, "full_tensor"):  # FSDP2: the norm is a DTensor over the shards
             grad_norm = grad_norm.full_tensor()
@@ -285,12 +349,12 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
         optimizer.step()
         scheduler.step()
         with torch.no_grad():
-            for k, v in policy.state_dict().items():
-                if v.dtype.is_floating_point:
-                    ema[k].lerp_(v, 1 - cfg.ema_decay)
+            current = policy.state_dict()
+            for k in tracked:
+                if current[k].dtype.is_floating_point:
+                    ema[k].lerp_(current[k], 1 - cfg.ema_decay)
                 else:
-                    ema[k].copy_(v)
-        logged = torch.stack([out["loss"], out["loss_head"], out["loss_ref"]]).detach()
+                    ema[k].copy_(current[k])
         if world > 1:
             dist.all_reduce(logged)
             logged /= world
@@ -316,6 +380,7 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
         if done % cfg.save_every == 0 or done == cfg.steps:
             # Gathering the full state is collective under FSDP2: every rank takes part, rank 0 writes.
             model_state, ema_state = layout.model_state(), layout.full(ema)
+            ema_state = {k: ema_state.get(k, v) for k, v in model_state.items()} if rank == 0 else {}
             opt_state = layout.optimizer_state(optimizer)
             if rank == 0:
                 train_s = None if before_s is None else before_s + time.perf_counter() - clock
