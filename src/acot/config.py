@@ -9,6 +9,7 @@ overrides) changes any field of the result.
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Literal
@@ -177,6 +178,40 @@ class HeadReferenceConfig:
 
 
 @dataclass(frozen=True)
+class LoraConfig:
+    """Low-rank adapters on one kind of Gemma stack, with openpi's semantics (src/openpi/models/lora.py).
+
+    Every attention projection (q, k, v, out) and FFN projection (gate, up, down) of the stack gets factors
+    `lora_a` / `lora_b`, both drawn from normal(init_std) as openpi does (not peft's zero B). The attention adds
+    `scaling * x a b` with scaling alpha / rank (alpha / sqrt(rank) with rslora); openpi's FeedForward adds x a b
+    unscaled, whatever alpha is (the same for its variants, whose alpha equals the rank). See acot.models.lora.
+    """
+
+    rank: int = 16
+    alpha: float = 16.0
+    rslora: bool = False
+    init_std: float = 0.01
+
+    def __post_init__(self) -> None:
+        _positive(self, "rank")
+        if not self.alpha > 0:
+            raise ValueError(f"LoraConfig.alpha={self.alpha} must be > 0")
+        if not self.init_std >= 0:
+            raise ValueError(f"LoraConfig.init_std={self.init_std} must be >= 0")
+
+    @property
+    def scaling(self) -> float:
+        """What the attention's LoRA product is multiplied by."""
+        return self.alpha / math.sqrt(self.rank) if self.rslora else self.alpha / self.rank
+
+
+# openpi's LoRA variants: gemma_2b_lora (the VLM's LLM) and gemma_300m_lora (the action expert).
+LORA_GEMMA_2B = LoraConfig(rank=16, alpha=16.0)
+LORA_GEMMA_300M = LoraConfig(rank=32, alpha=32.0)
+LORA_TARGETS = ("llm", "experts")
+
+
+@dataclass(frozen=True)
 class ModelConfig:
     vision: VisionConfig = field(default_factory=VisionConfig)
     llm: GemmaConfig = GEMMA_2B
@@ -204,9 +239,13 @@ class ModelConfig:
     loss_weight_ref: float = 1.0  # lambda_1
     loss_weight_head: float = 1.0  # lambda_2
     freeze_llm: bool = False  # the Gemma LLM of the VLM (not SigLIP or its projector, not the experts)
-    freeze_llm_embedder: bool = True  # with freeze_llm: the token embedding too (official default)
+    freeze_llm_embedder: bool = True  # with freeze_llm or lora_llm: the token embedding too (official default)
     # What guides the head in training (default: teacher forcing, as the official code; see HeadReferenceConfig).
     head_reference: HeadReferenceConfig = HeadReferenceConfig()
+    # LoRA on the VLM's LLM, and on the action experts (the head's and the EAR's); None = no LoRA. A LoRA'd stack is
+    # frozen except its factors (openpi's low-memory freeze filter): see acot.models.lora and `with_lora`.
+    lora_llm: LoraConfig | None = None
+    lora_experts: LoraConfig | None = None
 
     def __post_init__(self) -> None:
         _positive(self, "action_dim", "state_dim", "max_token_len", "agp_num_heads")
@@ -270,12 +309,20 @@ class ModelConfig:
 
     def to_dict(self) -> dict:
         """As a JSON-able dict. `head_reference` (training only) is written only when it is not teacher forcing,
-        so a teacher-forced model's config is the dict it was before the option existed (the golden fixtures'
-        configs and earlier checkpoints compare equal); from_dict fills it back with the default."""
+        and `lora_llm` / `lora_experts` only when set, so a teacher-forced model without LoRA has the dict it had
+        before the options existed (the golden fixtures' configs and earlier checkpoints compare equal); from_dict
+        fills them back with their defaults."""
         data = dataclasses.asdict(self)
         if self.head_reference == HeadReferenceConfig():
             del data["head_reference"]
+        for name in ("lora_llm", "lora_experts"):
+            if data[name] is None:
+                del data[name]
         return data
+
+    @property
+    def has_lora(self) -> bool:
+        return self.lora_llm is not None or self.lora_experts is not None
 
     @classmethod
     def from_dict(cls, data: dict) -> ModelConfig:
@@ -299,6 +346,8 @@ def _from_dict(cls: type, data: object, where: str):
         "reference": TrajectoryConfig,
         "iar": IARConfig,
         "head_reference": HeadReferenceConfig,
+        "lora_llm": LoraConfig,
+        "lora_experts": LoraConfig,
     }
     kwargs = {}
     for key, value in data.items():
@@ -447,3 +496,28 @@ def make_config(name: str, size: SizeName = "tiny") -> ModelConfig:
     if size not in ("paper", "tiny"):
         raise ValueError(f"unknown size {size!r}: choose 'paper' or 'tiny'")
     return PRESETS[name][1](size)
+
+
+def with_lora(cfg: ModelConfig, targets: str, rank: int | None = None) -> ModelConfig:
+    """`cfg` with LoRA on `targets`, a comma-separated choice of "llm" (the VLM's Gemma) and "experts" (the head's
+    action expert and the EAR's, when the model has one), e.g. "llm" or "llm,experts". Each target takes openpi's
+    variant (llm: gemma_2b_lora, rank 16 alpha 16; experts: gemma_300m_lora, rank 32 alpha 32); `rank` overrides
+    the rank of every chosen target and keeps the variant's alpha / rank (so the scaling stays 1). Targets not
+    named keep what `cfg` has. An unknown or repeated target, an empty choice or a rank <= 0 is a ValueError."""
+    chosen = [t.strip() for t in targets.split(",") if t.strip()]
+    if not chosen:
+        raise ValueError(f"LoRA targets {targets!r}: nothing to adapt; choose from {', '.join(LORA_TARGETS)} "
+                         "(comma-separated, e.g. llm,experts)")  # fmt: skip
+    unknown = [t for t in chosen if t not in LORA_TARGETS]
+    if unknown:
+        raise ValueError(f"LoRA targets {targets!r}: unknown {unknown}; choose from {', '.join(LORA_TARGETS)}")
+    if len(set(chosen)) != len(chosen):
+        raise ValueError(f"LoRA targets {targets!r}: a target is named twice")
+    if rank is not None and (isinstance(rank, bool) or not isinstance(rank, int) or rank <= 0):
+        raise ValueError(f"LoRA rank {rank!r} must be a positive integer")
+    changes = {}
+    for target, variant in (("llm", LORA_GEMMA_2B), ("experts", LORA_GEMMA_300M)):
+        if target in chosen:
+            lora = variant if rank is None else LoraConfig(rank, variant.alpha * rank / variant.rank)
+            changes[f"lora_{target}"] = lora
+    return dataclasses.replace(cfg, **changes)

@@ -29,6 +29,7 @@ from acot.models.ear import ExplicitActionReasoner
 from acot.models.expert import ExpertLayer, FlowDenoiser, Guide
 from acot.models.flow import euler_times, interpolate, masked_mse, rtc_velocity, sample_time, velocity_target
 from acot.models.iar import ImplicitActionReasoner
+from acot.models.lora import add_lora
 from acot.models.rtc import RTCRequest, guidance_target, steps_at_spacing
 from acot.types import ActionTargets, Observation
 
@@ -101,6 +102,8 @@ class ACoTPolicy(nn.Module):
         self.ear = ExplicitActionReasoner(cfg) if cfg.use_ear else None
         self.iar = ImplicitActionReasoner(cfg) if cfg.use_iar else None
         self.agp = make_agp(cfg) if cfg.uses_agp else None
+        if cfg.has_lora:  # after every other module: a model without LoRA draws the same initial weights
+            add_lora(self)
 
     # ------------------------------------------------------------------------------------------------ layers
     def prefix_layers(self) -> list[nn.Module]:

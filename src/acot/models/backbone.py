@@ -21,6 +21,9 @@ from acot.config import ModelConfig
 from acot.models.layers import attention, merge_heads, rope, rope_tables, split_heads
 from acot.types import Observation
 
+# What the VLM's last layer never runs (only its K/V are computed): no gradient reaches it.
+UNUSED_IN_LAST_LAYER = ("self_attn.q_proj", "self_attn.o_proj", "post_attention_layernorm", "mlp")
+
 
 @dataclass(frozen=True)
 class PrefixCache:
@@ -105,9 +108,9 @@ class VLMBackbone(nn.Module):
         # Nothing reads the prefix hidden states after the last layer's K/V: its attention output, MLP and the
         # final norm never run, so they take no gradient (and DDP does not wait for one).
         lm = self.paligemma.language_model
-        last = lm.layers[-1]
-        for unused in (lm.norm, last.self_attn.q_proj, last.self_attn.o_proj, last.post_attention_layernorm, last.mlp):
-            unused.requires_grad_(False)
+        lm.norm.requires_grad_(False)
+        for path in UNUSED_IN_LAST_LAYER:
+            lm.layers[-1].get_submodule(path).requires_grad_(False)
         if cfg.freeze_llm:  # as the official freeze filter: the LLM, and its embedder unless told otherwise
             lm.requires_grad_(False)
             lm.embed_tokens.requires_grad_(not cfg.freeze_llm_embedder)

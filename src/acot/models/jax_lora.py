@@ -13,7 +13,9 @@ openpi's LoRA (src/openpi/models/lora.py) gives each Gemma attention einsum (`q_
 
 The param tree holds no alpha: scripts/convert_jax_checkpoint.py records it, with rslora, per expert in the file's
 metadata under `lora` (JSON {expert suffix: {"alpha": float, "rslora": bool}}; "" is the VLM, "_1" openpi's action
-expert). Every folded tensor is listed in the load report.
+expert). Every folded tensor is listed in the load report. The factors of a stack the model itself adapts
+(cfg.lora_llm / cfg.lora_experts, acot.models.lora) are not folded: they load into its LoRA layers unmerged, and
+must match its rank, alpha and rslora.
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ import re
 
 import torch
 
+from acot.config import LoraConfig, ModelConfig
 from acot.models.weight_io import LoadReport, Source, WeightsError
 
 LORA_METADATA = "lora"
@@ -60,13 +63,55 @@ def _configs(source: Source, key: str) -> dict:
                            f'{{suffix: {{"alpha": float, "rslora": bool}}}} ({exc!r})') from None  # fmt: skip
 
 
-def fold_lora(source: Source, report: LoadReport) -> Source:
-    """-> a Source without LoRA factors whose dense tensors (float32) carry the LoRA products. A factor without its
-    partner or its dense weight, of the wrong shape, of a rank unlike its siblings', or an einsum factor without
-    a LoRA config in the metadata is a WeightsError naming the file and the key; nothing is changed in `source`."""
+def is_lora_key(key: str) -> bool:
+    """A LoRA factor's name in an openpi / official JAX tree."""
+    return bool(ATTN_FACTOR.fullmatch(key) or FFN_FACTOR.fullmatch(key))
+
+
+def lora_rank(key: str, shape: tuple[int, ...]) -> int:
+    """The rank a factor of this shape has: lora_a's last axis, lora_b's second-to-last."""
+    return shape[-1] if key.endswith("lora_a") else shape[-2]
+
+
+def own_lora(cfg: ModelConfig, target: str) -> LoraConfig | None:
+    """The model's LoRA config of the stack that holds `target` (one of its tensor names)."""
+    return cfg.lora_llm if target.startswith("backbone.") else cfg.lora_experts
+
+
+def check_lora_configs(source: Source, ours: dict[str, LoraConfig]) -> None:
+    """Factors that load unmerged (key -> the model's LoRA config of their stack) come in pairs and must have been
+    trained with the model's alpha and rslora (the file's metadata): the attention's LoRA product is scaled by
+    them. Else a WeightsError naming the file, the key and both configs."""
+    for key, lora in sorted(ours.items()):
+        partner = key[:-1] + ("b" if key.endswith("a") else "a")
+        if partner not in source.tensors:
+            raise WeightsError(f"{source.files[key]}: {key} has no partner {partner}")
+        m = ATTN_FACTOR.fullmatch(key)
+        if m is None:  # openpi's FeedForward LoRA is unscaled: its alpha does not matter
+            continue
+        suffix = m.group(3) or ""
+        configs = _configs(source, key)
+        if suffix not in configs:
+            raise WeightsError(f"{source.files[key]}: {key}: LoRA factors, but the metadata's `{LORA_METADATA}` has "
+                               f"no config (alpha, rslora) for the expert '{suffix}': write the file with "
+                               "scripts/convert_jax_checkpoint.py, which records it")  # fmt: skip
+        if configs[suffix] != (float(lora.alpha), bool(lora.rslora)):
+            alpha, rslora = configs[suffix]
+            raise WeightsError(f"{source.files[key]}: {key} was trained with alpha {alpha:g}, rslora {rslora}; the "
+                               f"model's LoRA has alpha {lora.alpha:g}, rslora {lora.rslora}: set the model's "
+                               "LoraConfig to the tree's")  # fmt: skip
+
+
+def fold_lora(source: Source, report: LoadReport, keep: set[str] = frozenset()) -> Source:
+    """-> a Source without LoRA factors (but those in `keep`, which stay as they are) whose dense tensors (float32)
+    carry the LoRA products. A factor without its partner or its dense weight, of the wrong shape, of a rank unlike
+    its siblings', or an einsum factor without a LoRA config in the metadata is a WeightsError naming the file and
+    the key; nothing is changed in `source`."""
     pairs: dict[str, dict[str, str]] = {}  # dense key -> {"a": key, "b": key}
     kinds: dict[str, tuple[str, str]] = {}  # dense key -> (einsum equation or "ffn", expert suffix)
     for key in source.tensors:
+        if key in keep:
+            continue
         m = ATTN_FACTOR.fullmatch(key)
         if m:
             dense, kind, suffix, ab = f"{m.group(1)}/w", EQUATIONS[m.group(2)], m.group(3) or "", m.group(4)

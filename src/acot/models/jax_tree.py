@@ -10,7 +10,9 @@ Two trees, one plan:
                  ACOTCheckpointWeightLoader does (action_* copied to coarse_action_*, each `_1` param cloned into
                  `_2`); the IAR and the AGP start fresh.
 The plan is built from the model's own tensors (`official_plan`): scanned layers are unstacked and einsum /
-LinearGeneral kernels reshaped onto this project's names. LoRA factors are folded in first (acot.models.jax_lora).
+LinearGeneral kernels reshaped onto this project's names. LoRA factors load unmerged into the stacks the model
+adapts (their slices of the stacked factors) and are folded into the dense weights of the others
+(acot.models.jax_lora); a tree without factors leaves a LoRA model's factors at their init.
 """
 
 from __future__ import annotations
@@ -22,7 +24,7 @@ from dataclasses import dataclass, field
 
 import torch
 
-from acot.models.jax_lora import fold_lora
+from acot.models.jax_lora import check_lora_configs, fold_lora, is_lora_key, lora_rank, own_lora
 from acot.models.weight_io import (
     ACOT_ONLY,
     HEAD_PARTS,
@@ -117,6 +119,9 @@ def _official_gemma(rest: str, shape: tuple[int, ...], suffix: str, g) -> tuple[
         return None
     i, part = int(m.group(1)), m.group(2)
     pick = functools.partial(_layer, i)
+    m = re.fullmatch(r"(self_attn|mlp)\.(\w+)_proj\.lora_([ab])", part)
+    if m:
+        return _official_lora(m.group(2), m.group(3), shape, suffix, depth, pick)
     if part == "self_attn.q_proj.weight":  # (N H, D) <- (N, D, H)
         d = shape[1]
         return (f"{llm}layers/attn/q_einsum{suffix}/w", (depth, n, d, h),
@@ -141,6 +146,25 @@ def _official_gemma(rest: str, shape: tuple[int, ...], suffix: str, g) -> tuple[
     if m.group(2) == "dense.weight":
         return f"{llm}layers/{norm}{suffix}/{leaf}", (depth, shape[1], shape[0]), pick(_transposed)
     return f"{llm}layers/{norm}{suffix}/{leaf}", (depth, *shape), pick(_same)
+
+
+def _official_lora(proj: str, ab: str, shape: tuple[int, ...], suffix: str, depth: int, pick: Callable):
+    """A LoRA factor of one projection (acot.models.lora keeps openpi's factor shapes less the layer axis) -> the
+    stacked factor of its einsum: q "L N D r" / "L N r H", kv "L 2 K D r" / "L 2 K r H" (k, then v), attn_vec
+    "L N H r" / "L N r D", gating_einsum_lora "L 2 D r" / "L 2 r F" (gate, then up), linear_lora "L F r" / "L r D"."""
+    llm = "PaliGemma/llm/layers/"
+    if proj in ("q", "o"):
+        einsum = "q_einsum" if proj == "q" else "attn_vec_einsum"
+        return f"{llm}attn/{einsum}{suffix}/lora_{ab}", (depth, *shape), pick(_same)
+    if proj in ("k", "v"):
+        j = 0 if proj == "k" else 1
+        return f"{llm}attn/kv_einsum{suffix}/lora_{ab}", (depth, 2, *shape), pick(lambda w: w[j])
+    if proj in ("gate", "up"):
+        j = 0 if proj == "gate" else 1
+        return f"{llm}mlp{suffix}/gating_einsum_lora_{ab}", (depth, 2, *shape), pick(lambda w: w[j])
+    if proj == "down":
+        return f"{llm}mlp{suffix}/linear_lora_{ab}", (depth, *shape), pick(_same)
+    return None
 
 
 def _official_vision(rest: str, shape: tuple[int, ...], v) -> tuple[str, tuple[int, ...], Callable] | None:
@@ -293,17 +317,24 @@ def jax_state(source: Source, model: torch.nn.Module, report: LoadReport) -> tup
             f"a JAX param tree ({report.layout}) loads into an ACoTPolicy (its config gives the geometry)"
         )
     own = model.state_dict()
-    source = fold_lora(without_nnx_value(source), report)
     plan, orphans = official_plan(own, cfg)
     known = KNOWN_OFFICIAL
     if report.layout == "openpi_jax":
         plan, known = openpi_plan(plan, report), KNOWN_OPENPI
         report.initialized += [name for name in orphans if name.startswith(ACOT_ONLY)]
         orphans = [name for name in orphans if not name.startswith(ACOT_ONLY)]
+    # The factors of a stack the model adapts load as they are (unmerged); every other pair is folded in.
+    source = without_nnx_value(source)
+    unmerged = {key for key in plan if is_lora_key(key) and key in source.tensors}
+    check_lora_configs(source, {key: own_lora(cfg, plan[key].targets[0][0]) for key in unmerged})
+    source = fold_lora(source, report, keep=unmerged)
     unknown = sorted(key for key in source.tensors if key not in plan and not known.fullmatch(key))
     report.unexpected += sorted(key for key in source.tensors if key not in plan)
     new_state = {}
     for key, entry in plan.items():
+        if key not in source.tensors and is_lora_key(key):  # a tree without LoRA: the factors keep their init
+            report.initialized += [name for name, _ in entry.targets]
+            continue
         if key not in source.tensors:
             more = f" and {len(entry.targets) - 1} more" if len(entry.targets) > 1 else ""
             report.missing.append(f"{key} (for {entry.targets[0][0]}{more})")
@@ -311,7 +342,9 @@ def jax_state(source: Source, model: torch.nn.Module, report: LoadReport) -> tup
         tensor = source.tensors[key]
         check_float(entry.targets[0][0], tensor, own[entry.targets[0][0]], key, source.files[key])
         if tuple(tensor.shape) != entry.shape:
-            report.mismatched.append(f"{key}: {tuple(tensor.shape)} vs {entry.shape} (for {entry.targets[0][0]})")
+            rank = f"; LoRA rank {lora_rank(key, tensor.shape)} in the tree, {lora_rank(key, entry.shape)} in the " \
+                   "model" if is_lora_key(key) else ""  # fmt: skip
+            report.mismatched.append(f"{key}: {tuple(tensor.shape)} vs {entry.shape} (for {entry.targets[0][0]}{rank})")
             continue
         for name, fn in entry.targets:
             new_state[name] = fn(tensor).to(own[name].dtype).contiguous()

@@ -16,7 +16,8 @@ Key layouts handled (one loader, rules applied in order):
     acot checkpoints     this project's names (a step folder: EMA weights)
     JAX param trees      orbax `params` flattened with "/" (scripts/convert_jax_checkpoint.py writes them):
                          the official ACoT-VLA's (`official_acot`: coarse_* and a 3-expert Gemma) and openpi's
-                         pi0 / pi0.5 (`openpi_jax`), LoRA factors folded in; see acot.models.jax_tree
+                         pi0 / pi0.5 (`openpi_jax`), LoRA factors folded in (or, into a model with LoRA on
+                         that stack, loaded unmerged); see acot.models.jax_tree
 
 Two properties of real sources need care:
   - PaliGemma ties its token embedding to `lm_head`. Writers that deduplicate shared tensors
@@ -115,7 +116,7 @@ def is_vlm_lm_head(key: str, layout: str) -> bool:
 
 
 def _fresh(name: str, layout: str) -> bool:
-    if name.startswith(ACOT_ONLY):
+    if name.startswith(ACOT_ONLY) or name.endswith((".lora_a", ".lora_b")):  # LoRA factors absent: their init
         return True
     return layout == "hf_paligemma" and not name.startswith("backbone.")
 
