@@ -303,12 +303,13 @@ def convert_dataset(src: tyro.conf.Positional[str], dst: tyro.conf.Positional[st
 
 
 def export(checkpoint: tyro.conf.Positional[str], out: tyro.conf.Positional[str],
-           weights: Literal["ema", "model"] = "ema") -> None:  # fmt: skip
+           weights: Literal["ema", "model"] = "ema", merge_lora: bool = False) -> None:  # fmt: skip
     """Write CHECKPOINT (a step folder, or a run folder: its latest) as a self-contained policy folder OUT:
-    config, EMA weights as safetensors, norm stats and tokenizer. Serve or evaluate OUT like a checkpoint."""
+    config, EMA weights as safetensors, norm stats and tokenizer. Serve or evaluate OUT like a checkpoint.
+    --merge-lora: a LoRA model's factors folded into dense weights (a config without LoRA)."""
     from acot.training.export import export_policy
 
-    print(f"wrote {export_policy(checkpoint, out, weights)}")
+    print(f"wrote {export_policy(checkpoint, out, weights, merge_lora)}")
 
 
 def import_(

@@ -5,7 +5,8 @@
     OUT/norm_stats.json    the normalization the model was trained with
     OUT/tokenizer.json     the prompt tokenizer, when the run used a local one (the byte tokenizer needs none)
 
-`acot serve OUT`, `acot eval OUT` and `CheckpointPolicy(OUT)` load it like a checkpoint. Written to a temporary
+`acot serve OUT`, `acot eval OUT` and `CheckpointPolicy(OUT)` load it like a checkpoint. `--merge-lora` writes a
+LoRA model as dense weights and a config without LoRA (what it merged: `exported_from.merged_lora`). Written to a temporary
 folder and renamed into place; an existing OUT is never overwritten.
 
 `acot import` writes the same folder from a checkpoint trained elsewhere (an openpi PyTorch or LeRobot pi0.5
@@ -52,13 +53,43 @@ def _publish(out: Path, fill: Callable[[Path], None]) -> Path:
     return out
 
 
-def export_policy(checkpoint: str | Path, out: str | Path, weights: str = "ema") -> Path:
+def merged_lora_weights(model: dict, tensors: dict, file: Path) -> tuple[dict, dict]:
+    """A LoRA model's config dict and weights -> (the config dict without LoRA, the dense weights): each adapted
+    projection's W + scale * lora product (acot.models.lora.merge_lora_state). The weights must fit the model
+    exactly, and the merged ones the dense model; else an error naming `file`."""
+    import torch
+
+    from acot.checkpoints import check_state_fits
+    from acot.config import ModelConfig
+    from acot.models import ACoTPolicy
+    from acot.models.lora import merge_lora_state
+
+    cfg = ModelConfig.from_dict(model)
+    if not cfg.has_lora:
+        raise ValueError(f"{file}: the model has no LoRA to merge (its config sets neither lora_llm nor lora_experts)")
+    with torch.device("meta"):  # names and shapes only
+        check_state_fits(ACoTPolicy(cfg).state_dict(), tensors, str(file))
+    dense_cfg, dense = merge_lora_state(cfg, tensors)
+    with torch.device("meta"):
+        check_state_fits(ACoTPolicy(dense_cfg).state_dict(), dense, f"{file} merged")
+    return dense_cfg.to_dict(), dense
+
+
+def export_policy(checkpoint: str | Path, out: str | Path, weights: str = "ema", merge_lora: bool = False) -> Path:
+    """merge_lora: write a LoRA model as the dense model it amounts to (config without LoRA, W + LoRA product per
+    adapted projection), which loads, serves and evaluates with no LoRA code."""
     src = check_checkpoint(resolve_policy_path(checkpoint))
     out = _new_folder(out)
     config = json.loads((src / "config.json").read_text())
+    if merge_lora and not ("lora_llm" in config.get("model", {}) or "lora_experts" in config.get("model", {})):
+        raise ValueError(f"{src / 'config.json'}: the model has no LoRA to merge (no lora_llm or lora_experts)")
 
     def fill(tmp: Path) -> None:
-        tensors = load_file(src / f"{weights}.safetensors")
+        file = src / f"{weights}.safetensors"
+        tensors = load_file(file)
+        if merge_lora:
+            lora = {k: config["model"][k] for k in ("lora_llm", "lora_experts") if k in config["model"]}
+            config["model"], tensors = merged_lora_weights(config["model"], tensors, file)
         save_file(tensors, tmp / "model.safetensors", metadata={"source": str(src), "weights": weights})
         tokenizer = config.get("inputs", {}).get("tokenizer", "")
         if tokenizer:
@@ -67,6 +98,8 @@ def export_policy(checkpoint: str | Path, out: str | Path, weights: str = "ema")
                 raise FileNotFoundError(f"{file}: the run's tokenizer is gone; it cannot be exported")
             shutil.copy(file, tmp / "tokenizer.json")
         config["exported_from"] = {"checkpoint": str(src), "weights": weights}
+        if merge_lora:
+            config["exported_from"]["merged_lora"] = lora
         (tmp / "config.json").write_text(json.dumps(config, indent=2))
         shutil.copy(src / "norm_stats.json", tmp / "norm_stats.json")
 
