@@ -6,8 +6,8 @@
     OUT/tokenizer.json     the prompt tokenizer, when the run used a local one (the byte tokenizer needs none)
 
 `acot serve OUT`, `acot eval OUT` and `CheckpointPolicy(OUT)` load it like a checkpoint. `--merge-lora` writes a
-LoRA model as dense weights and a config without LoRA (what it merged: `exported_from.merged_lora`). Written to a temporary
-folder and renamed into place; an existing OUT is never overwritten.
+LoRA model as dense weights and a config without LoRA (what it merged: `exported_from.merged_lora`). Written to a
+temporary folder and renamed into place; an existing OUT is never overwritten.
 
 `acot import` writes the same folder from a checkpoint trained elsewhere (an openpi PyTorch or LeRobot pi0.5
 checkpoint, e.g. pi05_libero) plus openpi's norm_stats.json, so it can be evaluated and served here directly.
