@@ -294,3 +294,14 @@ def test_an_alpha_unlike_the_trees_is_an_error(tmp_path):
         _unchanged_after(lora_fixture_policy(), file)
     with pytest.raises(WeightsError, match=r"no config \(alpha, rslora\) for the expert ''"):
         _unchanged_after(lora_fixture_policy(), _write(tmp_path, source.tensors, {}))
+
+
+def test_an_official_acot_tree_into_a_lora_model_loads_with_fresh_factors():
+    from tests.models.test_official_golden import FIXTURE, PARAMS, fixture_config
+
+    cfg = with_lora(fixture_config(json.loads((FIXTURE / "meta.json").read_text())), "llm,experts", rank=2)
+    policy = ACoTPolicy(cfg)
+    report = load_pretrained(policy, PARAMS)
+    factors = sorted(name for name in policy.state_dict() if "lora_" in name)
+    assert len(factors) == 3 * cfg.llm.depth * 7 * 2 and not report.missing and not report.mismatched
+    assert sorted(n for n in report.initialized if "lora_" in n) == factors
