@@ -115,35 +115,42 @@ def stats(
 
 
 def train(args: list[str]) -> None:
-    """acot train PRESET [--model NAME] [--overrides]: presets mirror the paper's appendix (libero, libero_plus,
-    vlabench, agibot_g1, agilex) plus `tiny` for the CPU benchmark; --model picks the model preset (default acot,
-    as its official recipe trains it) and every TrainConfig field is an override, the model's included
-    (--model.head.horizon 30, --model.no-freeze-llm, ...)."""
+    """acot train PRESET [--model NAME] [--lora llm|experts|llm,experts [--lora-rank R]] [--overrides]: presets
+    mirror the paper's appendix (libero, libero_plus, vlabench, agibot_g1, agilex) plus `tiny` for the CPU
+    benchmark; --model picks the model preset (default acot, as its official recipe trains it); --lora fine-tunes
+    low-rank adapters as openpi's low-memory configs do (openpi's ranks unless --lora-rank, no EMA); every
+    TrainConfig field is an override, the model's included (--model.head.horizon 30, --model.no-freeze-llm)."""
     from acot.training.train import TRAIN_PRESETS, TrainConfig, train_preset
     from acot.training.train import train as run_train
 
     presets = "\n".join(f"  {name:12s} {about}" for name, (about, _) in TRAIN_PRESETS.items())
-    usage = (f"usage: acot train PRESET [--model NAME] [--overrides]\n\ntrain presets:\n{presets}\n\nmodel presets: "
+    usage = (f"usage: acot train PRESET [--model NAME] [--lora TARGETS [--lora-rank R]] [--overrides]\n\ntrain presets:\n{presets}\n\nmodel presets: "
              f"{', '.join(PRESETS)}")  # fmt: skip
     if not args or args[0].startswith("-"):
         if any(a in ("-h", "--help") for a in args):
             print(usage)
             return
         raise SystemExit(f"acot train: name a train preset first\n{usage}")
-    name, rest, model = args[0], [], "acot"
+    name, rest, chosen = args[0], [], {"--model": "acot", "--lora": "", "--lora-rank": None}
     it = iter(args[1:])
     for arg in it:
-        if arg == "--model":
-            model = next(it, "")
-        elif arg.startswith("--model="):
-            model = arg.removeprefix("--model=")
+        flag = arg.split("=", 1)[0]
+        if flag in chosen:
+            chosen[flag] = arg.split("=", 1)[1] if "=" in arg else next(it, "")
         else:
             rest.append(arg)
+    model, lora, rank = chosen["--model"], chosen["--lora"], chosen["--lora-rank"]
     if name not in TRAIN_PRESETS:
         raise SystemExit(f"acot train: unknown train preset {name!r}\n{usage}")
     if model not in PRESETS:
         raise SystemExit(f"acot train: unknown model preset {model!r}\n{usage}")
-    cfg = tyro.cli(TrainConfig, default=train_preset(name, model), args=rest, prog=f"acot train {name}")
+    if rank is not None and not rank.isdigit():
+        raise SystemExit(f"acot train: --lora-rank {rank!r} is not a positive integer")
+    try:
+        default = train_preset(name, model, lora, None if rank is None else int(rank))
+    except ValueError as e:
+        raise SystemExit(f"acot train: {e}") from None
+    cfg = tyro.cli(TrainConfig, default=default, args=rest, prog=f"acot train {name}")
     result = run_train(cfg)
     print(f"final loss {result['losses'][-1]:.4f}; checkpoint {result['checkpoint']}")
 

@@ -23,7 +23,7 @@ import torch.distributed as dist
 from tqdm import tqdm
 
 from acot.checkpoints import check_state_fits, latest_checkpoint
-from acot.config import ModelConfig, SizeName, make_config
+from acot.config import ModelConfig, SizeName, make_config, with_lora
 from acot.data.dataset import DataConfig, check_stats_meta, collate, default_stats_path, norm_mode_for
 from acot.data.mixture import MixtureDataset
 from acot.data.sampling import batch_sampler, step_generator
@@ -162,11 +162,18 @@ TRAIN_PRESETS: dict[str, tuple[str, Callable[[str], TrainConfig]]] = {
 }  # fmt: skip
 
 
-def train_preset(name: str, model: str = "acot") -> TrainConfig:
-    """The train preset NAME (TRAIN_PRESETS) for the model preset MODEL."""
+def train_preset(name: str, model: str = "acot", lora: str = "", lora_rank: int | None = None) -> TrainConfig:
+    """The train preset NAME (TRAIN_PRESETS) for the model preset MODEL; with LORA ("llm", "experts" or
+    "llm,experts"), LoRA fine-tuning as openpi's low-memory configs do it: openpi's variants on those stacks
+    (acot.config.with_lora, LORA_RANK overriding their rank), each adapted stack's own weights frozen, no EMA."""
     if name not in TRAIN_PRESETS:
         raise ValueError(f"unknown train preset {name!r}; known: {', '.join(TRAIN_PRESETS)}")
-    return TRAIN_PRESETS[name][1](model)
+    cfg = TRAIN_PRESETS[name][1](model)
+    if lora:
+        cfg = dataclasses.replace(cfg, model=with_lora(cfg.model, lora, lora_rank), ema_decay=0.0)
+    elif lora_rank is not None:
+        raise ValueError("a LoRA rank without LoRA targets: add --lora llm (or llm,experts)")
+    return cfg
 
 
 # LIBERO's actions in the LeRobot-format LIBERO dataset are already deltas, so its delta mask stays empty; set
