@@ -66,16 +66,23 @@ def bench_memory(
     size: Literal["paper", "tiny"] = "paper",
     presets: tuple[str, ...] = ("pi05", "acot_ear", "acot_iar", "acot"),
     settings: tuple[str, ...] = (),
+    record: str = "",
 ) -> None:
     """Memory per GPU of each preset in each setting (bf16 inference; fine-tuning with the LLM frozen at batch 32
-    on one GPU; full fine-tuning at batch 128 on 8 GPUs with FSDP2), with and without gradient checkpointing,
-    estimated on the meta device (nothing is allocated), against each setting's goal."""
-    from acot.training.memory import SETTINGS, estimate_memory, memory_table
+    on one GPU; full fine-tuning at batch 128 on 8 GPUs with FSDP2; LoRA at an effective batch 32 on one 24 GB
+    GPU), with and without gradient checkpointing, estimated on the meta device (nothing is allocated), against
+    each setting's goal. --record PATH also writes the estimates as JSON (results/memory_paper.json is the one
+    docs/scale.md's table is generated from by `acot docs`)."""
+    from acot.files import write_json
+    from acot.training.memory import SETTINGS, estimate_memory, estimates_to_json, memory_table
 
     unknown = [s for s in settings if s not in SETTINGS]
     if unknown:
         raise SystemExit(f"unknown memory setting(s) {unknown}; choose from {list(SETTINGS)}")
-    print(memory_table([estimate_memory(p, s, size) for p in presets for s in settings or SETTINGS]))
+    estimates = [estimate_memory(p, s, size) for p in presets for s in settings or SETTINGS]
+    print(memory_table(estimates))
+    if record:
+        write_json(record, estimates_to_json(estimates, size))
 
 
 def stats(

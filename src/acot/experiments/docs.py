@@ -90,8 +90,21 @@ def glance(root: Path = ROOT) -> str:
     return "\n".join(lines)
 
 
-GENERATORS: dict[str, Callable[[Path], str]] = {"glance": glance}
-PAGES = ("README.md",)  # the pages that hold generated blocks
+MEMORY_RECORD = Path("results/memory_paper.json")
+
+
+def memory(root: Path = ROOT) -> str:
+    """The paper-size memory table of `acot bench memory --record results/memory_paper.json`."""
+    from acot.files import read_json
+    from acot.training.memory import estimates_from_json, memory_table
+
+    path = root / MEMORY_RECORD
+    data = read_json(path, RecordError, "missing: run `acot bench memory --size paper --record " f"{MEMORY_RECORD}`")
+    return memory_table(estimates_from_json(data, str(MEMORY_RECORD)))
+
+
+GENERATORS: dict[str, Callable[[Path], str]] = {"glance": glance, "memory": memory}
+PAGES = ("README.md", "docs/scale.md")  # the pages that hold generated blocks
 _BLOCK = re.compile(r"(<!-- generated: (\w+) \(acot docs\) -->\n)(.*?)(<!-- end generated -->)", re.DOTALL)
 
 

@@ -74,7 +74,10 @@ class MemorySetting:
     train: bool = True
     fsdp: bool = False  # FSDP2 with bf16 compute (train.py --fsdp on CUDA); else one GPU / DDP with bf16 autocast
     freeze_llm: bool = False
-    ema: bool = True  # train.py keeps an fp32 EMA of every weight
+    lora: str = ""  # LoRA targets as `acot train --lora` takes them (openpi's ranks); "" = none
+    grad_accum: int = 1  # micro-batches per step (`--grad-accum`): the step's activations are one micro-batch's
+    frozen_bf16: bool = False  # frozen weights stored in bf16 (`--frozen-dtype`, the default on CUDA)
+    ema: bool = True  # train.py keeps an fp32 EMA of the trainable weights
     autocast: bool = True  # fp32 weights under bf16 autocast (train.py on CUDA); False: fp32 throughout (CPU)
     dtype: torch.dtype = torch.bfloat16  # inference weights and activations
     goal_gib: float | None = None  # the budget this setting must fit in
@@ -83,8 +86,13 @@ class MemorySetting:
     def local_batch(self) -> int:
         return self.batch // self.world
 
+    @property
+    def micro_batch(self) -> int:
+        return self.local_batch // self.grad_accum
+
 
 GPU_80GB = 78.0  # GiB an 80 GB card leaves to tensors (what the device tool reports for an H100; context aside)
+GPU_24GB = 22.0  # GiB a 24 GB card (RTX 4090, L4, A10) leaves to tensors after the CUDA context and allocator slack
 SETTINGS: dict[str, MemorySetting] = {
     s.name: s
     for s in (
@@ -93,6 +101,12 @@ SETTINGS: dict[str, MemorySetting] = {
                       freeze_llm=True, goal_gib=GPU_80GB),
         MemorySetting("full_b128_fsdp8", "full fine-tuning, batch 128 on 8 GPUs, FSDP2 (per GPU)", batch=128,
                       world=8, fsdp=True, goal_gib=GPU_80GB),
+        MemorySetting("lora_b32_24gb", "LoRA on the LLM and experts (openpi's ranks), frozen weights in bf16, no EMA, "
+                      "batch 32 as 8 micro-batches of 4, one 24 GB GPU", batch=32, lora="llm,experts", grad_accum=8,
+                      frozen_bf16=True, ema=False, goal_gib=GPU_24GB),
+        MemorySetting("lora_llm_b32_24gb", "LoRA on the LLM (openpi's rank), frozen weights in bf16, no EMA, batch 32 "
+                      "as 8 micro-batches of 4, one 24 GB GPU", batch=32, lora="llm", grad_accum=8, frozen_bf16=True,
+                      ema=False, goal_gib=GPU_24GB),
     )
 }  # fmt: skip
 
@@ -118,10 +132,17 @@ class MemoryEstimate:
     math_attention_extra: int  # what saving attention probabilities (the math SDPA kernel) would add
 
     fsdp: bool = False  # gradients are sharded and persist beside the step's peak (not part of it)
+    # Gradient accumulation: every gradient exists from the first micro-batch on, beside each micro-batch's
+    # activations (the step's peak is then the gradients plus one micro-batch's activations).
+    accumulated: bool = False
+    micro_batch: int = 0  # the batch one forward sees (0: not a training setting)
 
     def total(self, checkpointing: bool = False) -> int:
         peak = self.peak_ckpt if checkpointing and self.peak_ckpt is not None else self.peak
         static = self.weights + self.optimizer + self.ema + self.gathered
+        if self.accumulated:
+            acts = self.activations_ckpt if checkpointing and self.activations_ckpt is not None else self.activations
+            return static + self.gradients + acts
         return static + peak + (self.gradients if self.fsdp else 0)
 
 
@@ -248,9 +269,21 @@ def _bytes(tensors) -> int:
     return sum(t.numel() * t.element_size() for t in tensors)
 
 
-def _meta_policy(cfg, dtype: torch.dtype, checkpointing: bool) -> ACoTPolicy:
+def store_frozen(policy: torch.nn.Module, dtype: torch.dtype) -> int:
+    """Frozen floating parameters stored in DTYPE (trainable ones untouched) -> the number converted."""
+    n = 0
+    for p in policy.parameters():
+        if not p.requires_grad and p.dtype.is_floating_point and p.dtype != dtype:
+            p.data = p.data.to(dtype)
+            n += 1
+    return n
+
+
+def _meta_policy(cfg, dtype: torch.dtype, checkpointing: bool, frozen_bf16: bool = False) -> ACoTPolicy:
     with torch.device("meta"):
         policy = ACoTPolicy(cfg).to(dtype)
+    if frozen_bf16:
+        store_frozen(policy, torch.bfloat16)
     if checkpointing:
         enable_gradient_checkpointing(policy)
     return policy
@@ -299,15 +332,18 @@ def _grad_hook(live: LiveTensors, free: bool):
     return hook
 
 
-def estimate_memory(preset: str, setting: MemorySetting | str, size: str = "paper") -> MemoryEstimate:
-    """The memory of `setting` for model `preset` at `size`, per GPU, built and run on the meta device."""
+def estimate_memory(preset: str, setting: MemorySetting | str, size: str = "paper", model=None) -> MemoryEstimate:
+    """The memory of `setting` for model `preset` at `size` (or the ModelConfig MODEL), per GPU, built and run on
+    the meta device."""
     import dataclasses
 
-    from acot.config import make_config
+    from acot.config import make_config, with_lora
 
     s = SETTINGS[setting] if isinstance(setting, str) else setting
-    cfg = dataclasses.replace(make_config(preset, size), freeze_llm=s.freeze_llm)
-    b = s.local_batch
+    cfg = dataclasses.replace(model or make_config(preset, size), freeze_llm=s.freeze_llm)
+    if s.lora:
+        cfg = with_lora(cfg, s.lora)
+    b = s.micro_batch
     if not s.train:
         policy = _meta_policy(cfg, s.dtype, False)
         live, _ = measure_step(policy, b, train=False)
@@ -317,11 +353,12 @@ def estimate_memory(preset: str, setting: MemorySetting | str, size: str = "pape
     dtype = torch.bfloat16 if s.fsdp else torch.float32
     runs = {}
     for ckpt in (False, True):
-        policy = _meta_policy(cfg, dtype, ckpt)
+        policy = _meta_policy(cfg, dtype, ckpt, s.frozen_bf16 and not s.fsdp)
         runs[ckpt] = measure_step(policy, b, train=True, autocast=s.autocast and not s.fsdp, free_grads=s.fsdp)
     params = list(policy.parameters())
     trainable = [p for p in params if p.requires_grad]
     n_all, n_train = sum(p.numel() for p in params), sum(p.numel() for p in trainable)
+    frozen_bytes = _bytes(p for p in params if not p.requires_grad)
     shard = s.world if s.fsdp else 1
     buffers = sum(x.numel() for x in policy.buffers())
     gathered = 0
@@ -335,10 +372,10 @@ def estimate_memory(preset: str, setting: MemorySetting | str, size: str = "pape
     return MemoryEstimate(
         preset,
         s.name,
-        weights=4 * (n_all + buffers) // shard,
+        weights=4 * (n_all + buffers) // shard if s.fsdp else 4 * (n_train + buffers) + frozen_bytes,
         gradients=4 * n_train // shard,
         optimizer=8 * n_train // shard,
-        ema=4 * (n_all + buffers) // shard if s.ema else 0,
+        ema=4 * (n_train + buffers) // shard if s.ema else 0,
         gathered=gathered,
         peak=live.peak,
         activations=live.peak - live.grads_at_peak,
@@ -346,7 +383,30 @@ def estimate_memory(preset: str, setting: MemorySetting | str, size: str = "pape
         activations_ckpt=live_ckpt.peak - live_ckpt.grads_at_peak,
         math_attention_extra=extra,
         fsdp=s.fsdp,
+        accumulated=s.grad_accum > 1,
+        micro_batch=b,
     )
+
+
+def estimates_to_json(estimates: list[MemoryEstimate], size: str) -> dict:
+    import dataclasses
+
+    return {"size": size, "estimates": [dataclasses.asdict(e) for e in estimates]}
+
+
+def estimates_from_json(data: dict, where: str) -> list[MemoryEstimate]:
+    """`estimates_to_json`'s output -> the estimates; a field or setting this code does not know is an error naming
+    WHERE (the estimates come from another version of the estimator: rerun `acot bench memory --record`)."""
+    import dataclasses
+
+    fields = {f.name for f in dataclasses.fields(MemoryEstimate)}
+    out = []
+    for row in data.get("estimates", []):
+        if set(row) != fields or row["setting"] not in SETTINGS:
+            raise ValueError(f"{where}: an estimate with fields {sorted(set(row) ^ fields)} or an unknown setting "
+                             f"{row.get('setting')!r}: rerun `acot bench memory --record {where}`")  # fmt: skip
+        out.append(MemoryEstimate(**row))
+    return out
 
 
 def memory_table(estimates: list[MemoryEstimate]) -> str:

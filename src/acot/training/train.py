@@ -33,7 +33,7 @@ from acot.models.flow import sample_time
 from acot.models.weights import load_pretrained
 from acot.training.checkpoint import load_training_state, save_checkpoint
 from acot.training.distributed import Replicated, Sharded, init_distributed
-from acot.training.memory import enable_gradient_checkpointing
+from acot.training.memory import enable_gradient_checkpointing, store_frozen
 from acot.training.metrics import MetricsLogger
 from acot.types import ActionTargets
 
@@ -203,16 +203,6 @@ def frozen_dtype(cfg: TrainConfig, device: torch.device) -> torch.dtype:
     if cfg.frozen_dtype == "auto":
         return torch.bfloat16 if device.type == "cuda" else torch.float32
     return getattr(torch, cfg.frozen_dtype)
-
-
-def store_frozen(policy: torch.nn.Module, dtype: torch.dtype) -> int:
-    """Frozen floating parameters stored in DTYPE (trainable ones untouched) -> the number converted."""
-    n = 0
-    for p in policy.parameters():
-        if not p.requires_grad and p.dtype.is_floating_point and p.dtype != dtype:
-            p.data = p.data.to(dtype)
-            n += 1
-    return n
 
 
 def micro_batches(obs, targets, tensors: list[torch.Tensor], parts: int):
