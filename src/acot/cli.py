@@ -131,8 +131,8 @@ def train(args: list[str]) -> None:
     from acot.training.train import train as run_train
 
     presets = "\n".join(f"  {name:12s} {about}" for name, (about, _) in TRAIN_PRESETS.items())
-    usage = (f"usage: acot train PRESET [--model NAME] [--lora TARGETS [--lora-rank R]] [--overrides]\n\ntrain presets:\n{presets}\n\nmodel presets: "
-             f"{', '.join(PRESETS)}")  # fmt: skip
+    usage = (f"usage: acot train PRESET [--model NAME] [--lora TARGETS [--lora-rank R]] [--overrides]\n\n"
+             f"train presets:\n{presets}\n\nmodel presets: {', '.join(PRESETS)}")  # fmt: skip
     if not args or args[0].startswith("-"):
         if any(a in ("-h", "--help") for a in args):
             print(usage)

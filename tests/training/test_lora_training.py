@@ -57,7 +57,8 @@ def test_lora_trains_its_factors_and_resumes_exactly_after_sigkill(dataset, tmp_
 
     # The same run in a process killed with SIGKILL once its third checkpoint exists, then resumed (one thread,
     # as the test process, so both runs reduce in the same order).
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(REPO / "src") + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    path = str(REPO / "src") + os.pathsep + os.environ.get("PYTHONPATH", "")
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": path}
     code = "import sys; from acot.cli import main; main(sys.argv[1:])"
     proc = subprocess.Popen([sys.executable, "-c", code, *_args(dataset, tmp_path / "killed")], env=env,
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
