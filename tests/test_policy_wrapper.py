@@ -81,7 +81,7 @@ def test_bad_frames_are_named(checkpoint):
     with pytest.raises(ValueError, match="finite"):
         policy.infer({**good, "observation.state": np.array([0, np.nan, 0, 0])})
     for wrong in (np.zeros(1), np.zeros(5)):  # a 1-entry state would broadcast over the 4 normalized dims
-        with pytest.raises(ValueError, match=r"'observation.state' has \d dims .* statistics have 4"):
+        with pytest.raises(ValueError, match=r"'observation.state' must be .* shape \(4,\), .*statistics have 4"):
             policy.infer({**good, "observation.state": wrong})
     with pytest.raises(ValueError, match="prompt"):
         policy.infer({**good, "prompt": 3})

@@ -9,7 +9,9 @@ yet executed) with "inference_delay" (the control steps, at most t', that will r
 the chunk is then sampled by guided real-time chunking (acot.models.rtc) to continue those steps.
 `AsyncChunkBroker` drives a policy so, requesting the next chunk while the current one executes.
 `CheckpointPolicy` runs a trained checkpoint in this process with the same input/output transforms as training;
-the serving client offers the same `infer`, so a rollout runs unchanged against a remote policy server.
+the serving client offers the same `infer`, so a rollout runs unchanged against a remote policy server. A frame is
+checked once (`CheckpointPolicy.check`: the Validate step of acot.data.steps and the real-time chunking fields);
+the server checks it before any work is spent on it and hands the checked frame on (`prepare(..., checked=True)`).
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ import concurrent.futures
 import threading
 import time
 from collections import deque
+from collections.abc import Mapping
 from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 from typing import NamedTuple, Protocol
@@ -26,8 +29,8 @@ import numpy as np
 import torch
 
 from acot.checkpoints import load_checkpoint_parts, load_weights, resolve_policy_path
-from acot.data.dataset import collate_observations
-from acot.data.pipeline import InputTransform, OutputTransform
+from acot.data.pipeline import InputTransform, OutputTransform, collate_observations
+from acot.data.steps import Validate, as_array
 from acot.data.transforms import prompt_style_of, to_delta
 from acot.models import ACoTPolicy
 from acot.models.rtc import INFERENCE_DELAY, PREV_ACTIONS, RTCConfig, RTCRequest, check_rtc_fields, resample
@@ -59,6 +62,26 @@ class Prepared(NamedTuple):
     rtc: RTCPrefix | None = None
 
 
+class RTCFields:
+    """The step that checks a frame's real-time chunking fields (acot.models.rtc.check_rtc_fields) -> {} when it
+    carries neither, else {"prev_actions": "t a" array, "inference_delay": int}. A list of equal-length lists of
+    numbers (msgpack's and JSON's arrays) becomes an array first; anything else is refused as it is."""
+
+    def __init__(self, steps: int, action_dim: int):
+        self.steps, self.action_dim = steps, action_dim
+
+    def __call__(self, frame: Mapping) -> dict:
+        prev = frame.get(PREV_ACTIONS)
+        if isinstance(prev, list | tuple):
+            rows = all(isinstance(r, list | tuple) and all(type(x) in (int, float) for x in r) for r in prev)
+            if rows and len({len(r) for r in prev}) == 1:
+                prev = np.asarray(prev, dtype=np.float64)
+        elif as_array(prev) is not None:  # a tensor, say
+            prev = as_array(prev)
+        fields = check_rtc_fields(prev, frame.get(INFERENCE_DELAY), self.steps, self.action_dim)
+        return {} if fields is None else {PREV_ACTIONS: fields[0], INFERENCE_DELAY: fields[1]}
+
+
 class CheckpointPolicy:
     """A trained checkpoint in this process. weights: "ema" (default, as the paper evaluates) or "model"."""
 
@@ -88,6 +111,12 @@ class CheckpointPolicy:
         self.inputs = InputTransform(self.cfg, self.normalizer, s["cameras"], s["state_key"], s["use_state"],
                                      s["tokenizer"], prompt_style_of(s))  # fmt: skip
         self.outputs = OutputTransform(self.normalizer, s["action_key"], tuple(s["delta_mask"]))
+        # The state is read for the model (use_state) and to undo delta actions.
+        reads_state = s["use_state"] or any(s["delta_mask"])
+        stats = self.normalizer.stats.get(s["state_key"])
+        self.validate = Validate(self.inputs.validate.cameras, s["state_key"] if reads_state else None,
+                                 None if stats is None else len(stats.mean))  # fmt: skip
+        self.rtc_fields = RTCFields(self.cfg.head.horizon, self.outputs.action_dim)
         self.num_steps, self.ref_num_steps = num_steps, ref_num_steps
         self.generator = torch.Generator().manual_seed(seed)
         self._noise_lock = threading.Lock()
@@ -95,7 +124,7 @@ class CheckpointPolicy:
             "policy": "acot-vla",
             "checkpoint": str(self.path),
             "preset": config.get("train", {}).get("model", ""),
-            "frame_keys": self.inputs.frame_keys,
+            "frame_keys": self.validate.keys,
             "action_dim": s["action_dim"],
             "action_horizon": self.cfg.head.horizon,
             "action_shift": self.cfg.head.shift,
@@ -103,10 +132,18 @@ class CheckpointPolicy:
             "reference_shift": self.cfg.reference.shift,
         }
 
-    def prepare(self, frame: dict, seed: int | None = None) -> Prepared:
+    def check(self, frame: Mapping) -> dict:
+        """A frame -> what this policy reads of it, checked: the observation (the Validate step, under the frame's
+        keys) and the real-time chunking fields; a KeyError or ValueError naming the problem otherwise."""
+        return {**self.validate(frame), **self.rtc_fields(frame)}
+
+    def prepare(self, frame: Mapping, seed: int | None = None, checked: bool = False) -> Prepared:
         """One request's share of a batch: its model sample and its sampling noise. seed: this request's own noise
-        stream (so its actions never depend on which other requests share its batch); None: the policy's stream."""
-        sample = self.inputs(frame)
+        stream (so its actions never depend on which other requests share its batch); None: the policy's stream.
+        checked: the frame is what `check` returned (the server checks before preparing), so it is not checked
+        again."""
+        frame = frame if checked else self.check(frame)
+        sample = self.inputs.prepare(frame)
         state = frame.get(self.spec["state_key"])
         rtc = self._rtc_prefix(frame, state)
         m = self.cfg
@@ -117,14 +154,11 @@ class CheckpointPolicy:
         return Prepared(sample, noise, ref_noise, state, rtc)
 
     def _rtc_prefix(self, frame: dict, state: np.ndarray | None) -> RTCPrefix | None:
-        """prev_actions / inference_delay (dataset action space) -> the model's space, as training's targets were
-        made: deltas against this frame's state, normalized; None when the frame carries neither."""
-        prev = frame.get(PREV_ACTIONS)
-        prev = prev if prev is None or isinstance(prev, np.ndarray) else np.asarray(prev, dtype=np.float64)
-        fields = check_rtc_fields(prev, frame.get(INFERENCE_DELAY), self.cfg.head.horizon, self.outputs.action_dim)
-        if fields is None:
+        """The checked prev_actions / inference_delay (dataset action space) -> the model's space, as training's
+        targets were made: deltas against this frame's state, normalized; None when the frame carries neither."""
+        if PREV_ACTIONS not in frame:
             return None
-        prev, delay = fields[0].astype(np.float64), fields[1]
+        prev, delay = frame[PREV_ACTIONS].astype(np.float64), frame[INFERENCE_DELAY]
         ref = resample(torch.from_numpy(prev), self.cfg.head.shift, self.cfg.reference.shift).numpy()
         out = self.outputs
         keys = (out.action_key, out.normalizer.reference_key(out.action_key))

@@ -11,11 +11,12 @@
                                    shows it in the dataset's action space
 
 Batches arrive from LeRobot's preprocessor: camera images "b c h w" in [0, 1] (or uint8), the state and actions
-already normalized by its NormalizerProcessorStep with the dataset statistics, and the task strings. From there
-each sample is prepared as acot's InputTransform prepares a frame (the same functions): images back to uint8,
-resized with padding to the model's size, scaled to [-1, 1] and, in training, augmented as openpi does; the prompt
-cleaned and tokenized with the discretized normalized state for pi0.5-style models. The head chunk and the EAR
-reference are both cut from the one window of future actions LeRobot loads (`action_delta_indices`).
+already normalized by its NormalizerProcessorStep with the dataset statistics, and the task strings. Each sample
+becomes an acot frame (images back to uint8 "h w c", the normalized state, the task as the prompt) and runs
+through the model steps of acot's InputTransform (acot.data.steps: Images, in training Augment as openpi does,
+Prompt with the discretized normalized state for pi0.5-style models, PadState); LeRobot's processors stand in for
+Validate and Normalize. The head chunk and the EAR reference are both cut from the one window of future actions
+LeRobot loads (`action_delta_indices`).
 """
 
 from __future__ import annotations
@@ -29,8 +30,8 @@ from lerobot.policies import PreTrainedPolicy
 from lerobot.utils.constants import ACTION, OBS_STATE
 from torch import Tensor
 
-from acot.data.pipeline import make_tokenizer, pad_to
-from acot.data.transforms import augment, image_to_model, resize_with_pad, tokenize
+from acot.data.pipeline import collate_observations, make_tokenizer, model_steps
+from acot.data.steps import Augment, Compose
 from acot.models import ACoTPolicy as ACoTModel
 from acot.models.rtc import from_lerobot
 from acot.types import ActionTargets, Observation
@@ -54,6 +55,9 @@ class ACoTPolicy(PreTrainedPolicy):
         if config.freeze_vision:
             self.model.backbone.paligemma.vision_tower.requires_grad_(False)
         self.tokenizer = make_tokenizer(config.tokenizer)
+        state_key = OBS_STATE if config.use_state else None
+        self.images, self.prompt, self.pad_state = model_steps(self.model_cfg, config.cameras, state_key,
+                                                               self.tokenizer, config.prompt_style)  # fmt: skip
         self.action_dim = config.action_feature.shape[-1]
         self.last_coarse_actions: Tensor | None = None
         self.reset()
@@ -73,14 +77,13 @@ class ACoTPolicy(PreTrainedPolicy):
                 {"params": [p for p in params if p.ndim < 2], "weight_decay": 0.0}]  # fmt: skip
 
     # ------------------------------------------------------------------------------------------------ inputs
-    def _image(self, x: Tensor, camera: str, generator: torch.Generator | None) -> Tensor:
-        """One "c h w" camera image (float in [0, 1] or uint8) -> "c s s" in [-1, 1], as InputTransform does."""
+    def _image(self, x: Tensor, camera: str) -> np.ndarray:
+        """One "c h w" camera image (float in [0, 1] or uint8) -> uint8 "h w c", as an acot frame holds it."""
         if x.ndim != 3 or x.shape[0] != 3:
             key = self.config.cameras[camera]
             raise ValueError(f"camera {key!r}: expected a (3, h, w) image, got {tuple(x.shape)}")
         u8 = x if x.dtype == torch.uint8 else (x.float() * 255).round().clamp(0, 255).to(torch.uint8)
-        img = image_to_model(resize_with_pad(u8.permute(1, 2, 0).cpu().numpy(), self.model_cfg.vision.image_size))
-        return img if generator is None else augment(img, generator, camera, self.config.augment_style)
+        return u8.permute(1, 2, 0).cpu().numpy()
 
     def _tasks(self, batch: dict, b: int) -> list[str]:
         tasks = batch.get("task")
@@ -91,43 +94,42 @@ class ACoTPolicy(PreTrainedPolicy):
             raise ValueError(f"'task' must be {b} strings, got {tasks!r}")
         return tasks
 
-    def observation(self, batch: dict, train: bool = False) -> Observation:
-        """A LeRobot batch (after the preprocessor) -> the model's Observation; augmented when `train`."""
-        m, cams = self.model_cfg, self.config.cameras
+    def frames(self, batch: dict) -> list[dict]:
+        """A LeRobot batch (after the preprocessor) -> one acot frame per sample: camera key -> uint8 "h w c", the
+        normalized state "d" (float64), "prompt" -> the task."""
+        cams = self.config.cameras
         missing = [k for k in [*cams.values(), *([OBS_STATE] if self.config.use_state else [])] if k not in batch]
         if missing:
             raise KeyError(f"the batch lacks {missing} (the policy reads {sorted(cams.values())} and the state)")
         b = batch[next(iter(cams.values()))].shape[0]
-        device = next(self.parameters()).device
-        augmenting = train and self.config.augment
-        images, masks = {}, {}
-        for camera in m.image_keys:
-            if camera in cams:
-                gens = [None] * b
-                if augmenting:  # per-sample seeds from the global RNG, as ACoTDataset draws them
-                    gens = [torch.Generator().manual_seed(int(torch.randint(0, 2**31, ()))) for _ in range(b)]
-                x = batch[cams[camera]]
-                images[camera] = torch.stack([self._image(x[i], camera, gens[i]) for i in range(b)])
-                masks[camera] = torch.ones(b, dtype=torch.bool)
-            else:  # a model camera the robot lacks: black and masked out (openpi's convention)
-                size = m.vision.image_size
-                images[camera] = torch.full((b, 3, size, size), -1.0)
-                masks[camera] = torch.zeros(b, dtype=torch.bool)
-        states = [None] * b
+        frames = [{"prompt": task} for task in self._tasks(batch, b)]
+        for camera, key in cams.items():
+            for i, frame in enumerate(frames):
+                frame[key] = self._image(batch[key][i], camera)
         if self.config.use_state:
             raw = batch[OBS_STATE]
             if raw.ndim != 2 or raw.shape[0] != b:
                 raise ValueError(f"{OBS_STATE!r} must be 'b d', got {tuple(raw.shape)}")
-            states = list(raw.detach().double().cpu().numpy())
-        tokens, token_masks = [], []
-        for task, state in zip(self._tasks(batch, b), states, strict=True):
-            ids, mask = tokenize(self.tokenizer, task, state if m.discrete_state else None, m.max_token_len,
-                                 m.llm.vocab_size, self.config.prompt_style)  # fmt: skip
-            tokens.append(torch.from_numpy(ids))
-            token_masks.append(torch.from_numpy(mask))
-        state = torch.stack([torch.from_numpy(pad_to(np.zeros(1) if s is None else s, m.state_dim)) for s in states])
-        obs = Observation(images, masks, torch.stack(tokens), torch.stack(token_masks), state)
-        return obs.to(device)
+            for frame, state in zip(frames, raw.detach().double().cpu().numpy(), strict=True):
+                frame[OBS_STATE] = state
+        return frames
+
+    def observation(self, batch: dict, train: bool = False) -> Observation:
+        """A LeRobot batch (after the preprocessor) -> the model's Observation; augmented when `train`."""
+        frames = self.frames(batch)
+        augmenting = train and self.config.augment
+        # Per camera, per sample seeds from the global RNG (camera by camera, as ACoTDataset draws its own).
+        cameras = [c for c in self.model_cfg.image_keys if c in self.config.cameras]
+        seeds = {c: [int(torch.randint(0, 2**31, ())) for _ in frames] for c in cameras} if augmenting else {}
+        samples = []
+        for i, frame in enumerate(frames):
+            augment = ()
+            if augmenting:
+                generators = {c: torch.Generator().manual_seed(seeds[c][i]) for c in cameras}
+                augment = (Augment(self.config.augment_style, generators),)
+            samples.append(Compose((self.images, *augment, self.prompt, self.pad_state))(frame))
+        device = next(self.parameters()).device
+        return collate_observations(samples).to(device)
 
     def targets(self, batch: dict) -> ActionTargets:
         """The head chunk (H steps every s frames) and the EAR reference (H_ref every s_ref) from the batch's one

@@ -19,9 +19,10 @@ import numpy as np
 import torch
 
 from acot.config import ModelConfig
-from acot.data.pipeline import InputTransform, pad_to
+from acot.data.pipeline import InputTransform, collate_observations
 from acot.data.reader import LeRobotDataset
 from acot.data.sampling import sampling_probs
+from acot.data.steps import Chunking
 from acot.data.transforms import (
     AUGMENT_STYLES,
     PROMPT_STYLES,
@@ -33,9 +34,7 @@ from acot.data.transforms import (
     PadSteps,
     PromptStyle,
     check_choice,
-    chunk_rows,
     style_name,
-    to_delta,
 )
 from acot.types import ActionTargets, Observation
 
@@ -268,9 +267,12 @@ class ACoTDataset(torch.utils.data.Dataset):
         if normalizer is not None:
             self.inputs = InputTransform(model, normalizer, self.cameras, self.state_key, cfg.use_state,
                                          cfg.tokenizer, cfg.prompt_style, cfg.augment_style)  # fmt: skip
-            # Statistics from before the reference had its own (training refuses them for EAR models, see
-            # check_stats_meta) normalized it with the action statistics; evaluating such a checkpoint keeps that.
-            self._reference_key = normalizer.reference_key(self.action_key)
+        # The reference is normalized with its own statistics; statistics from before it had its own (training
+        # refuses them for EAR models, see check_stats_meta) normalized it with the action statistics, and
+        # evaluating such a checkpoint keeps that (Normalizer.reference_key).
+        self.chunking = Chunking(self.action_key, (model.head.horizon, model.head.shift),
+                                 (model.reference.horizon, model.reference.shift), model.action_dim, cfg.pad_steps,
+                                 tuple(cfg.delta_mask), normalizer)  # fmt: skip
         self._episode_end = np.zeros(len(self.ds), dtype=np.int64)
         for ep in self.ds.episodes:
             self._episode_end[ep.start : ep.start + ep.length] = ep.start + ep.length
@@ -280,11 +282,7 @@ class ACoTDataset(torch.utils.data.Dataset):
 
     def action_chunk(self, row: int, horizon: int, shift: int) -> tuple[np.ndarray, np.ndarray]:
         """Un-normalized chunk (delta where configured) "t a_data" and its valid mask "t"."""
-        rows, valid = chunk_rows(row, int(self._episode_end[row]), horizon, shift, self.cfg.pad_steps)
-        chunk = self.actions[rows]
-        if self.cfg.delta_mask:
-            chunk = to_delta(chunk, self.state[row], np.asarray(self.cfg.delta_mask))
-        return chunk, valid
+        return self.chunking.cut(self.actions, self.state, row, int(self._episode_end[row]), horizon, shift)
 
     def frame(self, row: int) -> dict:
         """The raw frame at `row`, under the dataset's camera keys (what a robot would send at inference)."""
@@ -297,21 +295,13 @@ class ACoTDataset(torch.utils.data.Dataset):
     def __getitem__(self, item: int | tuple[int, int]) -> dict:
         """item: a row, or (row, augmentation seed) so that training batches are reproducible."""
         row, seed = item if isinstance(item, tuple) else (item, None)
-        m, norm = self.model, self.normalizer
         if self.inputs is None:
             raise ValueError("ACoTDataset needs normalization statistics to produce samples; run `acot stats`")
         gen = None
         if self.train and self.cfg.augment:
             gen = torch.Generator().manual_seed(int(torch.randint(0, 2**31, ()).item()) if seed is None else seed)
         sample = self.inputs(self.frame(row), gen)
-        head, head_valid = self.action_chunk(row, m.head.horizon, m.head.shift)
-        ref, ref_valid = self.action_chunk(row, m.reference.horizon, m.reference.shift)
-        sample.update(
-            actions=torch.from_numpy(pad_to(norm.normalize(self.action_key, head), m.action_dim)),
-            actions_valid=torch.from_numpy(head_valid),
-            reference=torch.from_numpy(pad_to(norm.normalize(self._reference_key, ref), m.action_dim)),
-            reference_valid=torch.from_numpy(ref_valid),
-        )
+        sample.update(self.chunking(self.actions, self.state, row, int(self._episode_end[row])))
         return sample
 
 
@@ -326,18 +316,6 @@ def check_same_dims(members: list[ACoTDataset]) -> None:
             detail = ", ".join(f"{root} {key!r}: {'none' if dims is None else dims}" for root, key, dims in rows)
             raise ValueError(f"the datasets differ in {what} dims ({detail}); datasets trained on together need "
                              f"the same {what} dims (choose the features with --data.{what}-key)")  # fmt: skip
-
-
-def collate_observations(samples: list[dict]) -> Observation:
-    """InputTransform outputs -> one batched Observation."""
-    stack = lambda key: torch.stack([s[key] for s in samples])  # noqa: E731
-    return Observation(
-        images={k: torch.stack([s["images"][k] for s in samples]) for k in samples[0]["images"]},
-        image_masks={k: torch.tensor([s["image_masks"][k] for s in samples]) for k in samples[0]["image_masks"]},
-        tokens=stack("tokens"),
-        token_mask=stack("token_mask"),
-        state=stack("state"),
-    )
 
 
 def collate(samples: list[dict]) -> tuple[Observation, ActionTargets]:

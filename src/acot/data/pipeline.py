@@ -2,9 +2,11 @@
 
 A *frame* is what a robot, a simulator or a dataset row offers at one time step, under the dataset's keys:
 camera keys -> uint8 "h w c" images, the state key -> a float vector, and "prompt" -> the task text.
-`InputTransform` turns a frame into a model sample (tensors without a batch axis); `OutputTransform` turns the
+`InputTransform` turns a frame into a model sample (tensors without a batch axis): the composition of the named
+steps of acot.data.steps, which the server and the LeRobot plugin compose in part. `OutputTransform` turns the
 model's normalized action chunk back into the dataset's action space (un-normalize, then undo the deltas).
-Because both ends run the same objects, what the model sees never depends on where it runs.
+`collate_observations` stacks samples into the model's Observation. Because both ends run the same steps, what
+the model sees never depends on where it runs.
 """
 
 from __future__ import annotations
@@ -15,6 +17,16 @@ import numpy as np
 import torch
 
 from acot.config import ModelConfig
+from acot.data.steps import (
+    SAMPLE_KEYS,
+    Augment,
+    Compose,
+    Images,
+    Normalize,
+    PadState,
+    Prompt,
+    Validate,
+)
 from acot.data.transforms import (
     AUGMENT_STYLES,
     PROMPT_STYLES,
@@ -23,13 +35,10 @@ from acot.data.transforms import (
     HFTokenizer,
     Normalizer,
     PromptStyle,
-    augment,
     check_choice,
     from_delta,
-    image_to_model,
-    resize_with_pad,
-    tokenize,
 )
+from acot.types import Observation
 
 
 def make_tokenizer(path: str):
@@ -37,17 +46,26 @@ def make_tokenizer(path: str):
     return HFTokenizer(path) if path else ByteTokenizer()
 
 
-def pad_to(x: np.ndarray, dim: int) -> np.ndarray:
-    """Zero-pad the last axis to `dim` (float32)."""
-    if x.shape[-1] > dim:
-        raise ValueError(f"a feature with {x.shape[-1]} dims does not fit the model's {dim}")
-    out = np.zeros((*x.shape[:-1], dim), dtype=np.float32)
-    out[..., : x.shape[-1]] = x
-    return out
+def model_steps(
+    model: ModelConfig,
+    cameras: Mapping[str, str],
+    state_key: str | None,
+    tokenizer,
+    prompt_style: PromptStyle = "openpi",
+) -> tuple[Images, Prompt, PadState]:
+    """The steps from a checked frame with its state normalized to the model sample: Images, Prompt, PadState.
+    state_key: None when the model reads no state. tokenizer: an object with `encode` (see make_tokenizer)."""
+    prompt_state = state_key if model.discrete_state else None  # pi0.5 writes the state into the prompt
+    return (
+        Images(dict(cameras), tuple(model.image_keys), model.vision.image_size),
+        Prompt(tokenizer, model.max_token_len, model.llm.vocab_size, prompt_style, prompt_state),
+        PadState(state_key, model.state_dim),
+    )
 
 
 class InputTransform:
-    """frame -> {"images", "image_masks", "tokens", "token_mask", "state"} for one sample.
+    """frame -> {"images", "image_masks", "tokens", "token_mask", "state"} for one sample:
+    Validate -> Normalize -> Images [-> Augment] -> Prompt -> PadState (acot.data.steps).
 
     cameras: model camera name -> frame key. Model cameras without a frame key get a black, masked-out image
     (openpi's convention for robots with fewer cameras than the model).
@@ -75,50 +93,42 @@ class InputTransform:
         self.state_key, self.use_state = state_key, use_state
         self.tokenizer = make_tokenizer(tokenizer)
         self.prompt_style, self.augment_style = prompt_style, augment_style
+        read = state_key if use_state else None
+        stats = normalizer.stats.get(state_key) if use_state else None
+        self.validate = Validate(tuple(self.cameras.values()), read, None if stats is None else len(stats.mean))
+        self.normalize = Normalize(normalizer, (state_key,) if use_state else ())
+        self.images, self.prompt, self.pad_state = model_steps(model, self.cameras, read, self.tokenizer, prompt_style)
 
     @property
     def frame_keys(self) -> list[str]:
         """The keys a frame must carry."""
-        return [*self.cameras.values(), *([self.state_key] if self.use_state else []), "prompt"]
+        return self.validate.keys
+
+    def steps(self, generator: torch.Generator | None = None) -> Compose:
+        """The steps after Validate; generator: training augmentation seed, None = no augmentation (inference)."""
+        augment = () if generator is None else (Augment(self.augment_style, generator),)
+        return Compose((self.normalize, self.images, *augment, self.prompt, self.pad_state))
 
     def __call__(self, frame: Mapping, generator: torch.Generator | None = None) -> dict:
         """generator: training augmentation seed; None = no augmentation (inference)."""
-        m = self.model
-        missing = [k for k in self.frame_keys if k not in frame]
-        if missing:
-            raise KeyError(f"observation lacks {missing}; expected keys {self.frame_keys}")
-        images, masks = {}, {}
-        for key in m.image_keys:
-            if key in self.cameras:
-                raw = np.asarray(frame[self.cameras[key]])
-                if raw.dtype != np.uint8 or raw.ndim != 3 or raw.shape[-1] != 3:
-                    raise ValueError(
-                        f"image {self.cameras[key]!r} must be uint8 (h, w, 3), got {raw.dtype} {raw.shape}"
-                    )
-                img = image_to_model(resize_with_pad(raw, m.vision.image_size))
-                images[key] = img if generator is None else augment(img, generator, key, self.augment_style)
-                masks[key] = True
-            else:
-                images[key] = torch.full((3, m.vision.image_size, m.vision.image_size), -1.0)
-                masks[key] = False
-        state = None
-        if self.use_state:
-            raw_state = np.asarray(frame[self.state_key], dtype=np.float64)
-            if raw_state.ndim != 1 or not np.isfinite(raw_state).all():
-                raise ValueError(f"state {self.state_key!r} must be a finite 1-D vector, got shape {raw_state.shape}")
-            state = self.normalizer.normalize(self.state_key, raw_state)
-        prompt = frame["prompt"]
-        if not isinstance(prompt, str):
-            raise ValueError(f"prompt must be a string, got {type(prompt).__name__}")
-        tokens, token_mask = tokenize(self.tokenizer, prompt, state if m.discrete_state else None, m.max_token_len,
-                                      m.llm.vocab_size, self.prompt_style)  # fmt: skip
-        return {
-            "images": images,
-            "image_masks": masks,
-            "tokens": torch.from_numpy(tokens),
-            "token_mask": torch.from_numpy(token_mask),
-            "state": torch.from_numpy(pad_to(np.zeros(1) if state is None else state, m.state_dim)),
-        }
+        return self.prepare(self.validate(frame), generator)
+
+    def prepare(self, frame: dict, generator: torch.Generator | None = None) -> dict:
+        """A frame `validate` has checked (and returned) -> the sample, without checking it again."""
+        data = self.steps(generator)(frame)
+        return {k: data[k] for k in SAMPLE_KEYS}
+
+
+def collate_observations(samples: list[dict]) -> Observation:
+    """InputTransform outputs -> one batched Observation."""
+    stack = lambda key: torch.stack([s[key] for s in samples])  # noqa: E731
+    return Observation(
+        images={k: torch.stack([s["images"][k] for s in samples]) for k in samples[0]["images"]},
+        image_masks={k: torch.tensor([s["image_masks"][k] for s in samples]) for k in samples[0]["image_masks"]},
+        tokens=stack("tokens"),
+        token_mask=stack("token_mask"),
+        state=stack("state"),
+    )
 
 
 class OutputTransform:

@@ -143,9 +143,9 @@ class PolicyServer:
         return None
 
     def _prepare(self, message: bytes):
-        """Decode, check and tokenize one request (in a worker thread, outside the model)."""
+        """Decode, check (once) and tokenize one request (in a worker thread, outside the model)."""
         frame, seed = self.frames(as_map(unpackb(message)))
-        return self.policy.prepare(frame, seed)
+        return self.policy.prepare(frame, seed, checked=True)
 
     async def _reply(self, message) -> tuple[bytes | str, int]:
         """-> (a msgpack reply, or a str naming the problem; the batch size, 0 for an error)."""
