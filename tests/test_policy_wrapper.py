@@ -87,6 +87,31 @@ def test_bad_frames_are_named(checkpoint):
         policy.infer({**good, "prompt": 3})
 
 
+def test_delta_actions_read_the_state_even_when_the_model_does_not(checkpoint, tmp_path):
+    """use_state=False with delta actions: the state is no model input, but the policy needs it to undo the deltas,
+    so it is one of the frame keys, checked, and handed on by the server too."""
+    import json
+    import shutil
+
+    from acot.serving.server import PolicyServer, ServeConfig
+
+    root, ckpt = checkpoint
+    stateless = tmp_path / "ck"
+    shutil.copytree(ckpt, stateless)
+    config = json.loads((stateless / "config.json").read_text())
+    config["inputs"]["use_state"] = False
+    (stateless / "config.json").write_text(json.dumps(config))
+    policy = CheckpointPolicy(stateless, seed=0)
+    assert "observation.state" in policy.metadata["frame_keys"]
+    frame = ACoTDataset(DataConfig(root=str(root), delta_mask=DELTA), policy.cfg, policy.normalizer).frame(4)
+    assert policy.inputs(frame)["state"].eq(0).all()  # not a model input
+    with pytest.raises(KeyError, match="observation.state"):
+        policy.infer({k: v for k, v in frame.items() if k != "observation.state"})
+    checked, _ = PolicyServer(policy, ServeConfig()).frames(frame)
+    reply = policy.finish(policy.prepare(checked, checked=True), {"actions": np.zeros((10, 8)), "coarse_actions": None})
+    np.testing.assert_allclose(reply["actions"], policy.outputs(np.zeros((10, 8)), frame["observation.state"]))
+
+
 def test_broken_checkpoint_config_is_named(checkpoint, tmp_path):
     import shutil
 
