@@ -107,7 +107,7 @@ def test_prompt_writes_the_discretized_state_for_pi05_only():
     assert out["tokens"][: len(ids)].tolist() == ids and out["tokens"][len(ids) :].eq(0).all()
     assert out["token_mask"].sum() == len(ids) and out["prompt"] == "pick_up"
     pi0 = Prompt(ByteTokenizer(), 64, 258)({"prompt": "pick_up", STATE: state})
-    assert pi0["tokens"][: 9].tolist() == [1, *(b + 2 for b in b"pick up"), 10 + 2]  # the task, then "\n"
+    assert pi0["tokens"][:9].tolist() == [1, *(b + 2 for b in b"pick up"), 10 + 2]  # the task, then "\n"
 
 
 def test_pad_state_zero_pads_and_reads_no_state_when_told():
