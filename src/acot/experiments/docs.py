@@ -99,7 +99,7 @@ def memory(root: Path = ROOT) -> str:
     from acot.training.memory import estimates_from_json, memory_table
 
     path = root / MEMORY_RECORD
-    data = read_json(path, RecordError, "missing: run `acot bench memory --size paper --record " f"{MEMORY_RECORD}`")
+    data = read_json(path, RecordError, f"missing: run `acot bench memory --size paper --record {MEMORY_RECORD}`")
     return memory_table(estimates_from_json(data, str(MEMORY_RECORD)))
 
 
