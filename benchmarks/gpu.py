@@ -29,7 +29,7 @@ from typing import Literal
 import torch
 import tyro
 
-from acot.config import make_config
+from acot.config import make_config, with_lora
 from acot.data.synthetic import random_observation, targets_for
 from acot.eval.flops import training_flops_per_sample
 from acot.eval.latency import latency_table, measure_latency
@@ -42,6 +42,7 @@ from acot.training.memory import (
     enable_gradient_checkpointing,
     estimate_memory,
     shard_fsdp2,
+    store_frozen,
 )
 
 # Dense bf16 tensor-core peaks (TFLOP/s) from the vendors' data sheets, matched against the device name.
@@ -139,13 +140,18 @@ def measure_inference(preset: str, size: str, device: torch.device, dtype: torch
 
 def train_steps(setting: MemorySetting, preset: str, size: str, device: torch.device, steps: int, ckpt: bool,
                 world: int) -> tuple[int, list[float]]:  # fmt: skip
-    """A few steps as `acot train` takes them on this device (bf16 autocast on CUDA, AdamW, clipping, fp32 EMA;
-    FSDP2 with bf16 compute for the FSDP setting). -> (peak bytes on this process, seconds per step)."""
+    """A few steps as `acot train` takes them on this device (bf16 autocast on CUDA, AdamW, clipping, an fp32 EMA of
+    the trainable weights; FSDP2 with bf16 compute for the FSDP setting; LoRA, bf16 frozen weights and
+    micro-batches where the setting has them). -> (peak bytes on this process, seconds per step)."""
     cfg = dataclasses.replace(make_config(preset, size), freeze_llm=setting.freeze_llm)
+    if setting.lora:
+        cfg = with_lora(cfg, setting.lora)
     _reset_peak(device)
     torch.manual_seed(0)
     with torch.device(device):
         policy = ACoTPolicy(cfg)
+    if setting.frozen_bf16 and device.type == "cuda":
+        store_frozen(policy, torch.bfloat16)
     if ckpt:
         enable_gradient_checkpointing(policy)
     from acot.training.distributed import LossModule
@@ -155,11 +161,13 @@ def train_steps(setting: MemorySetting, preset: str, size: str, device: torch.de
         forward = shard_fsdp2(forward, policy, mixed_bf16=device.type == "cuda")
     params = [p for p in policy.parameters() if p.requires_grad]
     opt = torch.optim.AdamW(params, lr=1e-5, betas=(0.9, 0.95), eps=1e-8)
-    ema = {k: v.detach().clone() for k, v in policy.state_dict().items()} if setting.ema else {}
-    local = setting.batch // world
-    obs = random_observation(cfg, local, torch.Generator().manual_seed(0))
-    targets = targets_for(obs, cfg)
-    obs, targets = obs.to(device), targets.to(device)
+    frozen = {n for n, p in policy.named_parameters() if not p.requires_grad}
+    ema = {k: v.detach().clone() for k, v in policy.state_dict().items() if k not in frozen} if setting.ema else {}
+    micro = setting.batch // world // setting.grad_accum
+    parts = []
+    for i in range(setting.grad_accum):
+        obs = random_observation(cfg, micro, torch.Generator().manual_seed(i))
+        parts.append((obs.to(device), targets_for(obs, cfg).to(device)))
     autocast = (torch.autocast("cuda", dtype=torch.bfloat16) if device.type == "cuda"
                 else torch.autocast("cpu", enabled=False))  # fmt: skip
     live, times = LiveTensors(), []
@@ -168,10 +176,11 @@ def train_steps(setting: MemorySetting, preset: str, size: str, device: torch.de
         _sync(device)
         start = time.perf_counter()
         with live if i == steps - 1 else _null():  # on CPU, the last step's own allocations
-            with autocast:
-                loss = forward(obs, targets)["loss"]
             opt.zero_grad(set_to_none=True)
-            loss.backward()
+            for obs, targets in parts:
+                with autocast:
+                    loss = forward(obs, targets)["loss"] / setting.grad_accum
+                loss.backward()
             torch.nn.utils.clip_grad_norm_(params, 1.0)
             opt.step()
             with torch.no_grad():

@@ -14,7 +14,7 @@ from safetensors.torch import load_file
 from acot.checkpoints import training_seconds
 from acot.config import ModelConfig, make_config
 from acot.experiments.cells import Budget, Cell
-from acot.experiments.grid import GridConfig, grid_cell
+from acot.experiments.grid import GridConfig, cell_key, grid_cell
 from acot.experiments.grid_run import grid
 from acot.experiments.pretrain import HELD_OUT, PretrainConfig, export_base, pretrain, pretrain_tasks, resolve_base
 from acot.experiments.records import RecordError, base_fingerprint
@@ -349,3 +349,35 @@ def test_an_interrupted_base_training_keeps_the_collection_budget(tmp_path, monk
         pretrain(cfg, progress=False)
     saved = json.loads((tmp_path / "budget.json").read_text())
     assert saved["collect_s"] > 0 and saved["frames"] > 0 and "train_s" not in saved
+
+
+def test_the_lora_grid_pairs_lora_with_the_official_fine_tuning(tmp_path, capsys):
+    """`acot grid lora`: LoRA cells beside the finetune grid's official cells (whose committed records it reads),
+    and a LoRA-minus-official table paired by configuration and over seeds, with samples/s and estimated memory."""
+    from acot.cli import main
+    from acot.experiments.grid import GRIDS
+
+    main(["grid", "lora", "--out", str(tmp_path), "--base", "results/base", "--records", "results/research", "--plan"])
+    printed = capsys.readouterr().out
+    assert "acot-base-lora_seed0" in printed and "pi05-base-lora_seed2" in printed
+    cell = grid_cell(GRIDS["lora"], "acot", "base", "lora", 0, base="results/base")
+    model = cell.model_config()
+    assert model.lora_llm.rank == 16 and model.lora_experts.rank == 32 and cell.lora == "llm,experts"
+    key = cell_key(GRIDS["lora"], cell, "base", "d", "b")
+    assert key["lora"] == "llm,experts"
+    official = grid_cell(GRIDS["lora"], "acot", "base", "official", 0)
+    assert "lora" not in cell_key(GRIDS["lora"], official, "base", "d", "b")  # the finetune grid's keys unchanged
+    rng = np.random.default_rng(0)
+    configs = [("reach-v3", e) for e in range(20)]
+
+    def runs(p: float) -> list[dict]:
+        return [{"outcomes": {c: bool(rng.random() < p) for c in configs}, "timing": {"train_s": 60.0 * (1 + s)}}
+                for s in range(3)]  # fmt: skip
+
+    cfg = dataclasses.replace(GRIDS["lora"], models=("pi05",), tasks=("reach-v3",), resamples=100,
+                              budget=dataclasses.replace(GRIDS["lora"].budget, steps=10, batch_size=4))  # fmt: skip
+    text, numbers = grid_tables(cfg, {("pi05", "base", "official"): runs(0.9), ("pi05", "base", "lora"): runs(0.2)})
+    (row,) = numbers["lora_effect"]
+    assert row["difference"]["mean"] < -0.4 and row["seeds"]["mean"] < -0.4 and row["seeds"]["p_holm"] is not None
+    assert row["samples_per_s"][0] == pytest.approx(40 / (60 * 2)) and row["peak_mib"][0] < row["peak_mib"][1]
+    assert "### LoRA's effect" in text and "| pi05 | base |" in text

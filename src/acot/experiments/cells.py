@@ -11,7 +11,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from acot.config import ModelConfig
+from acot.config import ModelConfig, with_lora
 from acot.eval.rollout import EvalConfig, evaluate_cached
 from acot.files import read_json, write_json
 from acot.training.train import override, recipe_model, train_preset
@@ -47,6 +47,7 @@ class Cell:
     # acot_ref_noise only (the noisy_truth head reference): its noise scale instead of the preset's, e.g. the EAR
     # error measured for the model at hand (`acot action-errors`, last column)
     ref_noise_std: tuple[float, ...] = ()
+    lora: str = ""  # LoRA targets (acot.config.with_lora: "llm", "experts", "llm,experts"), trained without EMA
 
     @property
     def folder(self) -> str:
@@ -61,7 +62,8 @@ class Cell:
             changes["freeze_llm"] = self.freeze_llm
         if self.ref_noise_std and cfg.head_reference.mode == "noisy_truth":
             changes["head_reference.noise_std"] = tuple(self.ref_noise_std)
-        return override(cfg, changes)
+        cfg = override(cfg, changes)
+        return with_lora(cfg, self.lora) if self.lora else cfg
 
 
 def ensure_dataset(root: Path, tasks: tuple[str, ...], episodes: int, workers: int, progress: bool) -> Path:
@@ -125,6 +127,7 @@ def train_cell(cell: Cell, data: Path, out: Path, budget: Budget, progress: bool
         seed=cell.seed,
         resume=last is not None,
         init_from=cell.init_from,
+        ema_decay=0.0 if cell.lora else train_preset("tiny").ema_decay,
     )
     return Path(train(cfg, progress=progress)["checkpoint"])
 

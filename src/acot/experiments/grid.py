@@ -17,7 +17,10 @@ from acot.sim import metaworld as mw
 Init = Literal["scratch", "base"]
 
 
-Recipe = Literal["official", "trainable"]
+Recipe = Literal["official", "trainable", "lora"]
+# The LoRA recipe: openpi's low-memory fine-tuning (gemma_2b_lora on the LLM, gemma_300m_lora on the experts, the
+# adapted stacks' own weights frozen, no EMA), as `acot train --lora llm,experts` runs it.
+LORA_TARGETS = "llm,experts"
 
 
 @dataclass(frozen=True)
@@ -27,7 +30,8 @@ class GridConfig:
     models: tuple[str, ...] = ("pi05", "acot_ear", "acot_iar", "acot")
     baseline: str = "pi05"  # every row's paired difference is against this model at the same start and recipe
     inits: tuple[Init, ...] = ("scratch", "base")  # from scratch, or from the pretrained base (--base)
-    recipes: tuple[Recipe, ...] = ("official", "trainable")  # official: the LLM frozen for ACoT; trainable: all
+    # official: the LLM frozen for ACoT; trainable: all; lora: LoRA on the LLM and experts (LORA_TARGETS)
+    recipes: tuple[Recipe, ...] = ("official", "trainable")
     seeds: tuple[int, ...] = (0, 1, 2)  # training seeds (also the evaluation's policy-noise seed)
     base: str = "runs/base"  # `acot pretrain`'s OUT, a run folder or a step folder
     data: str = ""  # fine-tuning data; "" = OUT/data, collected like the quickstart's (tasks x demos)
@@ -52,7 +56,7 @@ class GridConfig:
         if self.baseline not in self.models:
             raise ValueError(f"baseline {self.baseline!r} must be one of the models {list(self.models)}")
         for name, value, choices in (("inits", self.inits, ("scratch", "base")),
-                                     ("recipes", self.recipes, ("official", "trainable"))):  # fmt: skip
+                                     ("recipes", self.recipes, ("official", "trainable", "lora"))):  # fmt: skip
             if not value or set(value) - set(choices):
                 raise ValueError(f"{name} {list(value)}: choose from {list(choices)}")
         if not self.seeds:
@@ -76,10 +80,12 @@ def grid_cell(cfg: GridConfig, model: str, init: str, recipe: str, seed: int, ba
     """The cell of a row at a seed. Its name says what was trained, so equal trainings share a folder."""
     frozen = frozen_llm(model, recipe)
     noise = cfg.ref_noise_std if make_config(model, "tiny").head_reference.mode == "noisy_truth" else ()
-    name = f"{model}-{init}-{'llm_frozen' if frozen else 'llm_trained'}"
+    lora = LORA_TARGETS if recipe == "lora" else ""
+    name = f"{model}-{init}-{'lora' if lora else 'llm_frozen' if frozen else 'llm_trained'}"
     if noise:
         name += "-noise_" + "_".join(f"{x:g}" for x in noise)
-    return Cell(name, model, seed, init_from=base if init == "base" else "", freeze_llm=frozen, ref_noise_std=noise)
+    return Cell(name, model, seed, init_from=base if init == "base" else "", freeze_llm=None if lora else frozen,
+                ref_noise_std=noise, lora=lora)  # fmt: skip
 
 
 def cell_key(cfg: GridConfig, cell: Cell, init: str, data_fp: str | None, base_fp: str | None) -> dict:
@@ -92,7 +98,7 @@ def cell_key(cfg: GridConfig, cell: Cell, init: str, data_fp: str | None, base_f
             "ref_noise_std": list(cell.ref_noise_std),
             "budget": {k: getattr(b, k) for k in ("steps", "batch_size", "peak_lr", "warmup_steps")},
             "episodes": {k: ev[k] for k in EPISODE_KEYS}, "data": data_fp,
-            "base": base_fp if init == "base" else None}  # fmt: skip
+            "base": base_fp if init == "base" else None} | ({"lora": cell.lora} if cell.lora else {})  # fmt: skip
 
 
 # The grids, one command each: `acot grid finetune`, `acot grid reference`, `acot grid robustness`.
@@ -101,4 +107,7 @@ GRIDS: dict[str, GridConfig] = {
     "reference": GridConfig(name="reference", models=("acot", "acot_ref_sample", "acot_ref_noise", "acot_ref_onestep"),
                             baseline="acot", recipes=("official",), heldout_demos=10),
     "robustness": GridConfig(name="robustness", robustness_level=2),
+    # LoRA fine-tuning against the official recipe's full fine-tuning, from the base (`acot grid lora --base
+    # results/base`): the official rows are the finetune grid's cells, so their records are reused.
+    "lora": GridConfig(name="lora", models=("pi05", "acot"), inits=("base",), recipes=("official", "lora")),
 }  # fmt: skip

@@ -172,7 +172,7 @@ def pct(x: float) -> str:
 
 
 def llm_label(model: str, recipe: str) -> str:
-    return "frozen" if frozen_llm(model, recipe) else "trained"
+    return "LoRA" if recipe == "lora" else "frozen" if frozen_llm(model, recipe) else "trained"
 
 
 def _mean_timing(runs: list[dict], key: str) -> float:
@@ -201,6 +201,48 @@ def _effect_table(
                 f"| {model} | {which} | {pct_interval(stat, signed=True)} | {mc['a_only']} / "
                 f"{mc['b_only']} | {mc['p']:.3g} |"
             )
+    return [*text, ""]
+
+
+def lora_effect(cfg: GridConfig, results: dict, mats: dict, boot: dict, numbers: dict) -> list[str]:
+    """LoRA minus the official recipe's fine-tuning per model and start: paired by configuration and seed (pooled)
+    and over seeds (Holm across the table), with each row's training samples/s (the budget's samples over the
+    measured training wall-clock) and the estimated peak memory of its training step at the cells' size."""
+    from acot.training.memory import MemorySetting, estimate_memory
+
+    pairs = [((model, init, "lora"), (model, init, "official")) for model, init, recipe in mats
+             if recipe == "lora" and (model, init, "official") in mats]  # fmt: skip
+    if not pairs:
+        return []
+    samples = cfg.budget.steps * cfg.budget.batch_size
+
+    def cost(row) -> tuple[float, float]:
+        model, init, recipe = row
+        cell = grid_cell(cfg, model, init, recipe, cfg.seeds[0])
+        setting = MemorySetting("cell", "a grid cell's training step", batch=cfg.budget.batch_size,
+                                ema=not cell.lora, autocast=False)  # fmt: skip
+        peak = estimate_memory(model, setting, "tiny", model=cell.model_config()).total() / 2**20
+        return samples / (60 * _mean_timing(results[row], "train_s")), peak
+
+    rows = []
+    for a, b in pairs:
+        seeds = paired_over_seeds(mats[a].mean(axis=1).tolist(), mats[b].mean(axis=1).tolist())
+        rows.append({"model": a[0], "init": a[1], "versus": list(b), "difference": paired_bootstrap(mats[a], mats[b],
+                     **boot), "mcnemar": mcnemar_exact(mats[a], mats[b]), "seeds": seeds,
+                     "samples_per_s": [cost(a)[0], cost(b)[0]], "peak_mib": [cost(a)[1], cost(b)[1]]})  # fmt: skip
+    for row, adjusted in zip(rows, holm([r["seeds"]["p"] for r in rows]), strict=True):
+        row["seeds"]["p_holm"] = adjusted
+    numbers["lora_effect"] = rows
+    text = ["### LoRA's effect: LoRA minus the official recipe's fine-tuning, paired (%)", "",
+            "| model | start | LoRA - official [95% CI] | only LoRA / only official | McNemar p | over seeds [95% CI] | "
+            "p (seeds) | Holm p (seeds) | samples/s, LoRA / official | est. peak MiB, LoRA / official |",
+            "|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
+    for r in rows:
+        mc, s = r["mcnemar"], r["seeds"]
+        text.append(f"| {r['model']} | {r['init']} | {pct_interval(r['difference'], signed=True)} | {mc['a_only']} / "
+                    f"{mc['b_only']} | {mc['p']:.3g} | {pct_interval(s, signed=True)} | {_p(s['p'])} | "
+                    f"{_p(s['p_holm'])} | {r['samples_per_s'][0]:.1f} / {r['samples_per_s'][1]:.1f} | "
+                    f"{r['peak_mib'][0]:.0f} / {r['peak_mib'][1]:.0f} |")  # fmt: skip
     return [*text, ""]
 
 
@@ -273,6 +315,7 @@ def grid_tables(cfg: GridConfig, results: dict[tuple[str, str, str], list[dict]]
     text += _effect_table("the recipe's effect: everything trainable minus the official recipe (LLM frozen)",
                           "trainable - official", "start", pairs, mats, boot, listed,
                           numbers.setdefault("recipe_effect", []))  # fmt: skip
+    text += lora_effect(cfg, results, mats, boot, numbers)
     measured = {row: runs for row, runs in results.items() if all("action_errors" in r for r in runs)}
     if measured:
         text += ["### held-out action errors (normalized MSE in each model's own normalization, mean over seeds)", "",
