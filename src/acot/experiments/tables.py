@@ -234,8 +234,8 @@ def lora_effect(cfg: GridConfig, results: dict, mats: dict, boot: dict, numbers:
         row["seeds"]["p_holm"] = adjusted
     numbers["lora_effect"] = rows
     text = ["### LoRA's effect: LoRA minus the official recipe's fine-tuning, paired (%)", "",
-            "| model | start | LoRA - official [95% CI] | only LoRA / only official | McNemar p | over seeds [95% CI] | "
-            "p (seeds) | Holm p (seeds) | samples/s, LoRA / official | est. peak MiB, LoRA / official |",
+            "| model | start | LoRA - official [95% CI] | only LoRA / only official | McNemar p | over seeds [95% CI] "
+            "| p (seeds) | Holm p (seeds) | samples/s, LoRA / official | est. peak MiB, LoRA / official |",
             "|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
     for r in rows:
         mc, s = r["mcnemar"], r["seeds"]
