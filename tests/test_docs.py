@@ -20,9 +20,42 @@ def test_generated_blocks_match_the_committed_records():
 
 @pytest.fixture
 def copy(tmp_path):
-    shutil.copy(ROOT / "README.md", tmp_path / "README.md")
-    shutil.copytree(ROOT / docs.RECORDS, tmp_path / docs.RECORDS, ignore=shutil.ignore_patterns("reports"))
+    shutil.copytree(ROOT / docs.RECORDS, tmp_path / docs.RECORDS)
+    for page in (*docs.PAGES, docs.MEMORY_RECORD):
+        (tmp_path / page).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy(ROOT / page, tmp_path / page)
     return tmp_path
+
+
+def test_a_changed_report_or_memory_record_makes_its_page_stale(copy):
+    report = copy / docs.REPORTS / "module_scratch.json"
+    data = json.loads(report.read_text())
+    data["rows"][1]["vs_baseline_seeds"]["p_holm"] = 0.001
+    report.write_text(json.dumps(data))
+    memory = copy / docs.MEMORY_RECORD
+    data = json.loads(memory.read_text())
+    data["estimates"][0]["weights"] *= 2
+    memory.write_text(json.dumps(data))
+    assert docs.stale_pages(copy) == ["docs/scale.md", "results/research/README.md"]
+    assert sorted(docs.write_pages(copy)) == ["docs/scale.md", "results/research/README.md"]
+    assert docs.stale_pages(copy) == []
+    page = (copy / "results/research/README.md").read_text()
+    section = page[page.index("**module_scratch**") :]
+    assert "| 0.001 |" in section.split("**module_scratch_trainable**")[0]
+    data["estimates"][0]["setting"] = "nope"
+    memory.write_text(json.dumps(data))
+    with pytest.raises(ValueError, match="unknown setting 'nope'"):
+        docs.stale_pages(copy)
+
+
+def test_docs_pages_carry_no_history():
+    """Code and docs describe the code: no issue numbers or commit hashes in any page."""
+    for page in [ROOT / p for p in docs.PAGES] + sorted((ROOT / "docs").glob("*.md")):
+        text = page.read_text()
+        assert not re.search(r"\bissue \d+|\b[0-9a-f]{7}\b(?=[ ,;)])", text), page
+        for link in re.findall(r"\]\(([^)#]+)\)", text):
+            if "://" not in link:
+                assert (page.parent / link).exists(), (page, link)
 
 
 def test_a_changed_record_makes_the_page_stale_and_acot_docs_rewrites_it(copy):
@@ -30,7 +63,7 @@ def test_a_changed_record_makes_the_page_stale_and_acot_docs_rewrites_it(copy):
     data = json.loads(record.read_text())
     data["outcomes"] = [[t, e, False] for t, e, _ in data["outcomes"]]  # every episode of one seed fails
     record.write_text(json.dumps(data))
-    assert docs.stale_pages(copy) == ["README.md"]
+    assert docs.stale_pages(copy) == ["README.md"]  # the reports are rebuilt by the grid's commands, not here
     assert docs.write_pages(copy) == ["README.md"]
     assert docs.stale_pages(copy) == []
     rates = []

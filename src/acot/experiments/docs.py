@@ -103,8 +103,88 @@ def memory(root: Path = ROOT) -> str:
     return memory_table(estimates_from_json(data, str(MEMORY_RECORD)))
 
 
-GENERATORS: dict[str, Callable[[Path], str]] = {"glance": glance, "memory": memory}
-PAGES = ("README.md", "docs/scale.md")  # the pages that hold generated blocks
+REPORTS = RECORDS / "reports"
+
+
+def _llm(row: dict) -> str:
+    return "LoRA" if row["recipe"] == "lora" else "frozen" if row["frozen_llm"] else "trained"
+
+
+def reports(root: Path = ROOT) -> str:
+    """Every committed grid report (results/research/reports/NAME.json, rebuilt from the records by the commands
+    on the research page), one table each at the seed level: each row's success (mean over seeds, Student-t 95%
+    interval), its paired difference to the report's baseline over seeds with p and the Holm-adjusted p of the
+    report's family, then the pooled difference (seeds and configurations) and McNemar's p beside it."""
+    from acot.files import read_json
+
+    folder = root / REPORTS
+    names = sorted(p.stem for p in folder.glob("*.json"))
+    if not names:
+        raise RecordError(f"{REPORTS}: no reports")
+    lines = []
+    for name in names:
+        numbers = read_json(folder / f"{name}.json", RecordError)
+        rows, seen = [], set()
+        for row in numbers.get("rows", []):
+            same = (row["model"], row["init"], _llm(row))
+            if same not in seen:  # a training listed under two recipes (pi0.5 trains its LLM in each)
+                seen.add(same)
+                rows.append(row)
+        if not rows:
+            raise RecordError(f"{REPORTS / name}.json: no rows")
+        baselines = sorted({r["model"] for r in rows if "vs_baseline" not in r})
+        seeds = numbers["seeds"]
+        lines += [f"**{name}** ([report](reports/{name}.md); seeds {seeds}, {numbers['configs']} configurations; "
+                  f"baseline {', '.join(baselines)})", "",
+                  "| model | start | LLM | success over seeds [95% CI] | vs baseline over seeds [95% CI] | p | Holm p "
+                  "| pooled vs baseline [95% CI] | McNemar p |",
+                  "|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
+        for r in rows:
+            m, lo, hi = mean_interval(r["per_seed"])
+            cells = [
+                r["model"],
+                r["init"],
+                _llm(r),
+                f"{100 * m:.1f}" + (f" [{100 * lo:.1f}, {100 * hi:.1f}]" if len(r["per_seed"]) > 1 else ""),
+            ]
+            s = r.get("vs_baseline_seeds")
+            if s is None:
+                cells += ["-", "-", "-"]
+            else:
+                interval = f" [{100 * s['ci95'][0]:+.1f}, {100 * s['ci95'][1]:+.1f}]" if s.get("p") is not None else ""
+                cells += [f"{100 * s['mean']:+.1f}{interval}", _p(s.get("p")), _p(s.get("p_holm"))]
+            pooled = r.get("vs_baseline")
+            if pooled is None:
+                cells += ["-", "-"]
+            else:
+                lo, hi = pooled["ci95"]
+                cells += [f"{100 * pooled['mean']:+.1f} [{100 * lo:+.1f}, {100 * hi:+.1f}]", _p(r["mcnemar"]["p"])]
+            lines.append("| " + " | ".join(cells) + " |")
+        errors = numbers.get("action_errors", [])
+        labels = {(r["model"], r["init"], r["recipe"]): _llm(r) for r in numbers["rows"]}
+        if errors:
+            lines += [
+                "",
+                "Action errors (normalized MSE in each model's own normalization, mean over seeds; head, "
+                "head given the true reference, the EAR's reference):",
+                "",
+                "| model | start | LLM | head | head, true reference | EAR reference |",
+                "|---|---|---|---|---|---|",
+            ]
+            for e in errors:
+                cells = [f"{e[k]:.4f}" if k in e else "-" for k in ("head", "head_true_ref", "reference")]
+                llm = labels[(e["model"], e["init"], e["recipe"])]
+                lines.append(f"| {e['model']} | {e['init']} | {llm} | " + " | ".join(cells) + " |")
+        lines.append("")
+    return "\n".join(lines).rstrip()
+
+
+def _p(p: float | None) -> str:
+    return "-" if p is None else f"{p:.2g}"
+
+
+GENERATORS: dict[str, Callable[[Path], str]] = {"glance": glance, "memory": memory, "reports": reports}
+PAGES = ("README.md", "docs/scale.md", "results/research/README.md")  # the pages that hold generated blocks
 _BLOCK = re.compile(r"(<!-- generated: (\w+) \(acot docs\) -->\n)(.*?)(<!-- end generated -->)", re.DOTALL)
 
 
