@@ -251,7 +251,8 @@ class AsyncChunkBroker:
     before any, at most the remainder's length), so the policy continues those steps (guided real-time chunking);
     rtc=False is naive asynchronous execution (the same schedule, the new chunk unguided).
     simulated_delay: run each request synchronously but switch to its reply only that many steps later, as if
-    inference took that long (a deterministic schedule for benchmarks and tests; no thread).
+    inference took that long (a deterministic schedule for benchmarks, tests and delayed rollouts; no thread);
+    0: the reply takes over at the very step that asked for it, at its step 0 (inference took no time).
     """
 
     def __init__(
@@ -311,6 +312,15 @@ class AsyncChunkBroker:
             self._pending.set_result(self.policy.infer(frame))
         self._requested_at = self._step
 
+    def _take(self) -> dict:
+        """Switch to the pending reply at its step `rtc_delay` (the steps since its request) -> the reply."""
+        reply = {**self._pending.result(), "rtc_delay": self._step - self._requested_at}
+        self._pending = None
+        self.delays.append(reply["rtc_delay"])
+        self._chunk = np.asarray(reply["actions"])
+        self._index = min(reply["rtc_delay"], len(self._chunk) - 1)
+        return reply
+
     def act(self, frame: dict) -> tuple[np.ndarray, dict | None]:
         reply = None
         if self._chunk is None:
@@ -318,13 +328,11 @@ class AsyncChunkBroker:
             self._chunk, self._index = np.asarray(reply["actions"]), 0
         elif self._pending is not None and (self._arrived() or self._index >= len(self._chunk)):
             # A reply is due; one that is not yet here when the old chunk is spent is waited for.
-            reply = {**self._pending.result(), "rtc_delay": self._step - self._requested_at}
-            self._pending = None
-            self.delays.append(reply["rtc_delay"])
-            self._chunk = np.asarray(reply["actions"])
-            self._index = min(reply["rtc_delay"], len(self._chunk) - 1)
+            reply = self._take()
         if self._pending is None and self._index >= self.replan:
             self._request(frame)
+            if self.simulated_delay == 0:
+                reply = self._take()
         action = self._chunk[self._index]
         self._index += 1
         self._step += 1

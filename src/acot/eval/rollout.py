@@ -17,8 +17,10 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from acot.eval.execution import EXECUTIONS, action_jumps, check_chunk, make_broker, waits_for
 from acot.eval.stats import summarize
-from acot.policy import ChunkBroker, Policy
+from acot.models.rtc import RTC_REFERENCES, RTCConfig
+from acot.policy import Policy
 from acot.sim import registry
 from acot.sim.perturb import Perturbation
 
@@ -50,10 +52,27 @@ class EvalConfig:
     # simulator key -> the policy's frame key, for a policy trained on a dataset that names them otherwise (e.g.
     # physical-intelligence/libero's "image", "wrist_image", "state" for the LIBERO adapter's LeRobot keys)
     repack: dict[str, str] = field(default_factory=dict)
+    # How chunks are executed when inference takes `delay` control steps (acot.eval.execution): "sync" (the robot
+    # holds still meanwhile), "naive" (asynchronous: the old chunk runs on) or "rtc" (asynchronous, the new chunk
+    # guided onto the old one's remainder). rtc_reference: what a checkpoint with an EAR guides (RTCConfig.reference;
+    # "" = RTCConfig's default).
+    execution: str = "sync"
+    delay: int = 0
+    rtc_reference: str = ""
 
     def __post_init__(self) -> None:
         if self.episodes <= 0 or self.replan < 0 or self.max_steps < 0 or self.workers <= 0:
             raise ValueError("episodes and workers must be positive, replan and max_steps >= 0")
+        if self.execution not in EXECUTIONS:
+            raise ValueError(f"execution {self.execution!r}: choose one of {', '.join(EXECUTIONS)}")
+        if self.delay < 0:
+            raise ValueError(f"delay {self.delay}: the control steps one inference takes, >= 0")
+        if self.rtc_reference and (self.execution != "rtc" or self.rtc_reference not in RTC_REFERENCES):
+            raise ValueError(f"rtc_reference {self.rtc_reference!r}: one of {', '.join(RTC_REFERENCES)}, with "
+                             "execution 'rtc' only")  # fmt: skip
+        if (self.execution != "sync" or self.delay) and self.sim != "metaworld":
+            raise ValueError(f"execution {self.execution!r} at delay {self.delay}: delayed execution is defined for "
+                             "Meta-World only (its hold-still action)")  # fmt: skip
         if self.perturb:
             Perturbation.parse(self.perturb)
         resolved = registry.resolve(self.sim, self.tasks, self.cameras, self.image_size)
@@ -83,10 +102,12 @@ def make_env(cfg: EvalConfig, task: str):
 
 
 def run_episode(env, policy: Policy, episode: int, cfg: EvalConfig, record: bool) -> dict:
-    """One rollout; with `record`, also the camera frames, every chunk's EAR reference and the executed actions."""
+    """One rollout; with `record`, also the camera frames, every chunk's EAR reference and the executed actions.
+    cfg.execution / cfg.delay: how chunks are executed while inference takes that many steps (eval.execution); the
+    result's "jumps" are the action-jump sums, "held" the steps the robot held still."""
     if hasattr(policy, "reset"):
         policy.reset(cfg.seed * 100_003 + episode)
-    broker = ChunkBroker(policy, cfg.replan)
+    broker = make_broker(policy, cfg.replan, cfg.execution, cfg.delay)
     frame = env.reset(episode)
     missing = sorted(set(cfg.repack) - set(frame))
     if missing:
@@ -97,21 +118,40 @@ def run_episode(env, policy: Policy, episode: int, cfg: EvalConfig, record: bool
         raise ValueError(f"the policy reads {unmet}, which the {cfg.sim} frames do not hold (their keys: "
                          f"{sorted(frame)}): map them with --repack SIM_KEY FRAME_KEY ...")  # fmt: skip
     success, latency, executed, chunks, video = False, [], [], [], []
+    policy_actions, switches, held = [], [], 0
     limit = cfg.max_steps or env.step_limit
+
+    def execute(action: np.ndarray) -> None:
+        nonlocal frame, success
+        if record:
+            video.append(np.concatenate([frame[env.camera_key(c)] for c in env.cameras], axis=1))
+        executed.append(np.asarray(action, dtype=np.float32))
+        frame, success = env.step(action)
+
     while env.elapsed < limit and not success:
         start = time.perf_counter()
         action, reply = broker.act({cfg.repack.get(k, k): v for k, v in frame.items()} if cfg.repack else frame)
         if reply is not None:
             latency.append((time.perf_counter() - start) * 1000)
+            check_chunk(reply, cfg.replan, cfg.delay, cfg.execution)
             if record:
                 chunks.append({"step": env.elapsed, "actions": np.asarray(reply["actions"]).tolist(),
                                "coarse_actions": np.asarray(reply.get("coarse_actions", [])).tolist()})  # fmt: skip
-        if record:
-            video.append(np.concatenate([frame[env.camera_key(c)] for c in env.cameras], axis=1))
-        executed.append(np.asarray(action, dtype=np.float32))
-        frame, success = env.step(action)
+            if cfg.delay and waits_for(reply, cfg.execution):  # the robot holds still while the chunk is computed
+                for _ in range(cfg.delay):
+                    if env.elapsed >= limit or success:
+                        break
+                    execute(env.hold_action(executed[-1] if executed else None))
+                    held += 1
+                if env.elapsed >= limit or success:
+                    break
+        switches.append(reply is not None and bool(policy_actions))
+        policy_actions.append(np.asarray(action, dtype=np.float64))
+        execute(action)
+    jumps = action_jumps(policy_actions, switches)
     result = {"task": env.task, "episode": episode, "success": success, "length": env.elapsed,
-              "step_limit": limit, "latency_ms": latency, "prompt": env.prompt}  # fmt: skip
+              "step_limit": limit, "latency_ms": latency, "prompt": env.prompt, "jumps": jumps,
+              "held": held}  # fmt: skip
     if record:
         video.append(np.concatenate([frame[env.camera_key(c)] for c in env.cameras], axis=1))
         ref_shift = getattr(policy, "metadata", {}).get("reference_shift", 2)
@@ -124,11 +164,11 @@ def run_episode(env, policy: Policy, episode: int, cfg: EvalConfig, record: bool
 _WORKER: dict = {}
 
 
-def _init_worker(policy_spec: str, threads: int, compile: bool = False) -> None:
+def _init_worker(policy_spec: str, threads: int, compile: bool = False, rtc_reference: str = "") -> None:
     import torch
 
     torch.set_num_threads(threads or 1)  # one process per core already
-    _WORKER["policy"] = make_policy(policy_spec, compile)
+    _WORKER["policy"] = make_policy(policy_spec, compile, rtc_reference)
 
 
 def _worker_episode(job: tuple[EvalConfig, str, int, bool]) -> dict:
@@ -139,16 +179,20 @@ def _worker_episode(job: tuple[EvalConfig, str, int, bool]) -> dict:
     return run_episode(_WORKER[key], _WORKER["policy"], episode, cfg, record)
 
 
-def make_policy(spec: str, compile: bool = False) -> Policy:
+def make_policy(spec: str, compile: bool = False, rtc_reference: str = "") -> Policy:
     """A checkpoint folder, or ws://host:port[?api_key=...] for a remote policy server (compile: the checkpoint's
-    model compiled here; a server compiles its own with `acot serve --compile`)."""
+    model compiled here; a server compiles its own with `acot serve --compile`). rtc_reference: the checkpoint's
+    RTCConfig.reference ("" = the default); a server has its own (`acot serve --rtc-reference`)."""
     if spec.startswith(("ws://", "wss://")):
+        if rtc_reference:
+            raise ValueError(f"rtc_reference {rtc_reference!r} applies to a checkpoint; the policy server at "
+                             f"{spec} guides as its `acot serve --rtc-reference` says")  # fmt: skip
         from acot.serving.client import PolicyClient
 
         return PolicyClient.from_url(spec)
     from acot.policy import CheckpointPolicy
 
-    policy = CheckpointPolicy(spec)
+    policy = CheckpointPolicy(spec, rtc=RTCConfig(reference=rtc_reference) if rtc_reference else None)
     if compile:
         from acot.models.compile import compile_checkpoint_policy
 
@@ -162,10 +206,15 @@ def evaluate(policy: Policy | str, cfg: EvalConfig, out_dir: str | Path | None =
     -> {"summary": ..., "episodes": [...]}; with out_dir, also writes results.json, report.md, videos and plots.
     """
     jobs = [(cfg, t, e, e < cfg.videos) for t in cfg.tasks for e in range(cfg.episodes)]
+    own = getattr(getattr(policy, "rtc", None), "reference", cfg.rtc_reference)  # a policy object's own setting
+    if cfg.rtc_reference and not isinstance(policy, str) and own != cfg.rtc_reference:
+        raise ValueError(f"rtc_reference {cfg.rtc_reference!r}, but the policy given guides {own!r}: pass a "
+                         "checkpoint path, or a policy made with that RTCConfig")  # fmt: skip
     results = []
     bar = tqdm(total=len(jobs), desc="eval", disable=not progress, dynamic_ncols=True)
     if isinstance(policy, str) and cfg.workers > 1:
-        with mp.get_context("spawn").Pool(cfg.workers, _init_worker, (policy, cfg.policy_threads, cfg.compile)) as pool:
+        with mp.get_context("spawn").Pool(cfg.workers, _init_worker, (policy, cfg.policy_threads, cfg.compile,
+                                                                    cfg.rtc_reference)) as pool:
             for r in pool.imap_unordered(_worker_episode, jobs):
                 results.append(r)
                 bar.update(1)
@@ -177,7 +226,7 @@ def evaluate(policy: Policy | str, cfg: EvalConfig, out_dir: str | Path | None =
             torch.set_num_threads(cfg.policy_threads)
         env = None
         try:
-            policy = make_policy(policy, cfg.compile) if isinstance(policy, str) else policy
+            policy = make_policy(policy, cfg.compile, cfg.rtc_reference) if isinstance(policy, str) else policy
             for _, task, episode, record in jobs:  # grouped by task: one simulator open at a time
                 if env is None or env.task != task:
                     if env is not None:
@@ -205,10 +254,15 @@ def evaluate(policy: Policy | str, cfg: EvalConfig, out_dir: str | Path | None =
 # What decides an episode's outcome besides the policy: saved results are reused only when these agree (and, on
 # LIBERO, the protocol: episode_keys). The grids' records keep these keys.
 EPISODE_KEYS = ("tasks", "episodes", "replan", "max_steps", "perturb", "seed", "image_size", "cameras", "sim")
+# How chunks are executed, and the defaults that results saved without these keys were made with.
+EXECUTION_DEFAULTS = {"execution": "sync", "delay": 0, "rtc_reference": ""}
 
 
 def episode_keys(cfg: EvalConfig) -> tuple[str, ...]:
-    return EPISODE_KEYS + (("protocol",) if cfg.sim == "libero" else ())
+    """EPISODE_KEYS, LIBERO's protocol, and the execution keys where they differ from their defaults (so a default
+    configuration keys exactly as before they existed)."""
+    delayed = any(getattr(cfg, k) != v for k, v in EXECUTION_DEFAULTS.items())
+    return EPISODE_KEYS + (("protocol",) if cfg.sim == "libero" else ()) + (tuple(EXECUTION_DEFAULTS) if delayed else ())
 
 
 def evaluate_cached(policy: Policy | str, cfg: EvalConfig, out_dir: Path, progress: bool = True) -> dict:
@@ -220,9 +274,11 @@ def evaluate_cached(policy: Policy | str, cfg: EvalConfig, out_dir: Path, progre
         return evaluate(policy, cfg, out_dir, progress=progress)
     saved = json.loads(done.read_text())
     want = json.loads(json.dumps(asdict(cfg)))  # tuples -> lists, as saved
-    differ = [k for k in episode_keys(cfg) if saved.get("config", {}).get(k) != want[k]]
+    was = saved.get("config", {})
+    was = {**EXECUTION_DEFAULTS, **was} if isinstance(was, dict) else {}  # saved before the execution keys existed
+    differ = [k for k in dict.fromkeys(episode_keys(cfg) + tuple(EXECUTION_DEFAULTS)) if was.get(k) != want[k]]
     if differ:
-        was = [saved.get("config", {}).get(k) for k in differ]
+        was = [was.get(k) for k in differ]
         raise ValueError(
             f"{done} was evaluated with other {differ} ({was} vs {[want[k] for k in differ]}): remove "
             "it or choose another output folder"

@@ -217,6 +217,15 @@ class MetaWorldEnv:
         self._obs, _, _, _, info = self.env.step(np.clip(action, -1, 1).astype(np.float32))
         return self.frame(), bool(info["success"])
 
+    @staticmethod
+    def hold_action(last: np.ndarray | None) -> np.ndarray:
+        """The action that holds the arm still: a zero xyz delta (Meta-World moves the hand's mocap target by the
+        delta, so the target stays where it is) with the gripper command kept: the last executed action's, clipped
+        to [-1, 1] as the env clips it; before any action, -1 (open: the command under which reset settles the
+        fingers)."""
+        grip = -1.0 if last is None else float(np.clip(np.asarray(last, dtype=np.float64).reshape(-1)[3], -1, 1))
+        return np.array([0.0, 0.0, 0.0, grip], dtype=np.float32)
+
     def expert_action(self) -> np.ndarray:
         return np.clip(self.expert.get_action(self._obs), -1, 1).astype(np.float32)
 
