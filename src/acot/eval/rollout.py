@@ -213,8 +213,8 @@ def evaluate(policy: Policy | str, cfg: EvalConfig, out_dir: str | Path | None =
     results = []
     bar = tqdm(total=len(jobs), desc="eval", disable=not progress, dynamic_ncols=True)
     if isinstance(policy, str) and cfg.workers > 1:
-        with mp.get_context("spawn").Pool(cfg.workers, _init_worker, (policy, cfg.policy_threads, cfg.compile,
-                                                                    cfg.rtc_reference)) as pool:
+        init = (policy, cfg.policy_threads, cfg.compile, cfg.rtc_reference)
+        with mp.get_context("spawn").Pool(cfg.workers, _init_worker, init) as pool:
             for r in pool.imap_unordered(_worker_episode, jobs):
                 results.append(r)
                 bar.update(1)
@@ -262,7 +262,8 @@ def episode_keys(cfg: EvalConfig) -> tuple[str, ...]:
     """EPISODE_KEYS, LIBERO's protocol, and the execution keys where they differ from their defaults (so a default
     configuration keys exactly as before they existed)."""
     delayed = any(getattr(cfg, k) != v for k, v in EXECUTION_DEFAULTS.items())
-    return EPISODE_KEYS + (("protocol",) if cfg.sim == "libero" else ()) + (tuple(EXECUTION_DEFAULTS) if delayed else ())
+    protocol = ("protocol",) if cfg.sim == "libero" else ()
+    return EPISODE_KEYS + protocol + (tuple(EXECUTION_DEFAULTS) if delayed else ())
 
 
 def evaluate_cached(policy: Policy | str, cfg: EvalConfig, out_dir: Path, progress: bool = True) -> dict:
