@@ -20,7 +20,9 @@ def test_generated_blocks_match_the_committed_records():
 
 @pytest.fixture
 def copy(tmp_path):
-    shutil.copy(ROOT / "README.md", tmp_path / "README.md")
+    for page in docs.PAGES:
+        (tmp_path / page).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy(ROOT / page, tmp_path / page)
     shutil.copytree(ROOT / docs.RECORDS, tmp_path / docs.RECORDS, ignore=shutil.ignore_patterns("reports"))
     return tmp_path
 

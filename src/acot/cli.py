@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import sys
 from collections.abc import Callable
 from typing import Literal
@@ -180,6 +181,9 @@ def evaluate(
     image_size: int = 0,
     compile: bool = False,
     repack: dict[str, str] | None = None,
+    execution: Literal["sync", "naive", "rtc"] = "sync",
+    delay: int = 0,
+    rtc_reference: Literal["", "ear_and_head", "head_only"] = "",
 ) -> None:
     """Roll POLICY (a checkpoint folder, or ws://host:port of `acot serve`) out; prints success per task with
     95% CIs and writes OUT (default: POLICY/eval or runs/eval) with report.md, results.json, videos, plots.
@@ -193,12 +197,16 @@ def evaluate(
     layout; level 1-3). --compile runs a checkpoint's model compiled (torch.compile, compiled once per worker
     before its first episode). --repack SIM_KEY FRAME_KEY ... renames the simulator's keys to the ones the policy
     was trained on, e.g. for physical-intelligence/libero's: --repack observation.images.image image
-    observation.images.wrist_image wrist_image observation.state state."""
+    observation.images.wrist_image wrist_image observation.state state. --delay D (Meta-World) simulates inference
+    taking D control steps, executed --execution sync (the robot holds still meanwhile), naive (the previous chunk
+    runs on) or rtc (guided real-time chunking; --rtc-reference for a checkpoint with an EAR); see
+    docs/evaluation.md."""
     from acot.eval.report import success_table
     from acot.eval.rollout import evaluate as run_eval
 
     cfg = _eval_config(sim, tasks, episodes, replan, max_steps, workers, perturb, seed, videos, image_size, compile,
                        protocol, repack)  # fmt: skip
+    cfg = dataclasses.replace(cfg, execution=execution, delay=delay, rtc_reference=rtc_reference)
     folder = out or (f"{policy.rstrip('/')}/eval" if "://" not in policy else "runs/eval")
     result = run_eval(policy, cfg, folder)
     print(success_table(result["summary"]))
@@ -391,10 +399,19 @@ def grid(args: list[str]) -> None:
     models x {scratch, base} x {official recipe, all trainable} x seeds, evaluated on the same episode
     configurations (50 per task); success with bootstrap intervals and paired differences against the baseline;
     `reference` compares the head reference options with held-out action errors; `robustness` adds the
-    seven-dimension table for the best baseline and the best ACoT. Resumable cell by cell; --plan lists them."""
+    seven-dimension table for the best baseline and the best ACoT. Resumable cell by cell; --plan lists them.
+    `acot grid delay [--out OUT --records DIR --no-train ...]`: the same scratch cells (pi05, acot; official recipe)
+    rolled out with inference taking d control steps (--delays 0 2 4) under sync, naive and rtc execution (rtc per
+    EAR reference option); success paired against sync at the same d, and the action jump at chunk switches."""
     from acot.experiments.grid import GRIDS
     from acot.experiments.grid_run import grid as run_grid
 
+    if args[:1] == ["delay"]:
+        from acot.experiments.delay import DelayConfig
+        from acot.experiments.delay import delay as run_delay
+
+        run_delay(tyro.cli(DelayConfig, args=args[1:], prog="acot grid delay"))
+        return
     configs = {name: (f"grid {name!r}", cfg) for name, cfg in GRIDS.items()}
     run_grid(tyro.extras.overridable_config_cli(configs, args=args, prog="acot grid"))
 

@@ -90,8 +90,15 @@ def glance(root: Path = ROOT) -> str:
     return "\n".join(lines)
 
 
-GENERATORS: dict[str, Callable[[Path], str]] = {"glance": glance}
-PAGES = ("README.md",)  # the pages that hold generated blocks
+def delay(root: Path = ROOT) -> str:
+    """The inference-delay table (acot grid delay) from the committed records in results/research/delay."""
+    from acot.experiments.delay import delay_block
+
+    return delay_block(root / RECORDS / "delay", shown=f"{RECORDS}/delay")
+
+
+GENERATORS: dict[str, Callable[[Path], str]] = {"glance": glance, "delay": delay}
+PAGES = ("README.md", "docs/evaluation.md")  # the pages that hold generated blocks
 _BLOCK = re.compile(r"(<!-- generated: (\w+) \(acot docs\) -->\n)(.*?)(<!-- end generated -->)", re.DOTALL)
 
 

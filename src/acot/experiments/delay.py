@@ -1,0 +1,410 @@
+"""`acot grid delay`: Meta-World success and action jumps when inference takes d control steps, for synchronous
+execution, naive asynchronous switching and guided real-time chunking (acot.eval.execution), per model and seed.
+
+The cells are the research grid's (`grid_cell(..., "scratch", "official", seed)`: pi05 and acot from scratch with
+the official recipe, trained by `train_cell` into OUT/cells/CELL/train), so an OUT where `acot grid` or another
+process trained them is picked up as it is. Conditions: every delay x mode; naive at delay 0 is left out (it is
+sync: the same requests from the same frames, each chunk from its step 0); rtc at delay 0 stays (its chunk start is
+still guided toward the old chunk's remainder); a model with an EAR runs rtc once per reference option
+(RTCConfig.reference). Sync at delay 0 is the grid's own evaluation (OUT/cells/CELL/eval); the other conditions
+evaluate into OUT/cells/CELL/delay/CONDITION.
+
+Resumable: each (cell, condition) evaluation is kept on disk and added to the cell's record (RECORDS/CELL.json, keyed
+like the grid's records: model, seed, recipe, budget, episode configurations, data fingerprint; each condition with
+its execution settings) as soon as it finishes, so the report rebuilds from committed records without checkpoints.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from acot.config import PRESETS, make_config
+from acot.eval.execution import EXECUTIONS, JUMP_KEYS, pooled_jumps
+from acot.eval.rollout import EXECUTION_DEFAULTS, evaluate_cached
+from acot.eval.stats import holm, mcnemar_exact, mean_interval, paired_bootstrap, paired_over_seeds
+from acot.experiments.cells import Budget, Cell, ensure_dataset, eval_config, finished, train_cell
+from acot.experiments.grid import GridConfig, cell_key, grid_cell
+from acot.experiments.records import RecordError, agreed_fingerprints, check_key, code_version, data_fingerprint
+from acot.files import read_json, write_json
+from acot.models.rtc import RTC_REFERENCES
+from acot.sim import metaworld as mw
+
+VERSION = 1
+KIND = "delay"
+
+
+@dataclass(frozen=True)
+class Condition:
+    """How one evaluation executes chunks: EvalConfig.execution, .delay and .rtc_reference."""
+
+    execution: str
+    delay: int
+    rtc_reference: str = ""
+
+    @property
+    def name(self) -> str:
+        mode = f"rtc_{self.rtc_reference}" if self.rtc_reference else self.execution
+        return f"{mode}_d{self.delay}"
+
+    @property
+    def label(self) -> str:
+        return f"rtc ({self.rtc_reference})" if self.rtc_reference else self.execution
+
+    def settings(self) -> dict:
+        return {"execution": self.execution, "delay": self.delay, "rtc_reference": self.rtc_reference}
+
+
+@dataclass(frozen=True)
+class DelayConfig:
+    name: str = "delay"  # the report: REPORTS/NAME.md and REPORTS/NAME.json
+    out: str = "runs/research"  # the grid's OUT: cells/CELL/train (trained here unless there), data/
+    models: tuple[str, ...] = ("pi05", "acot")
+    seeds: tuple[int, ...] = (0, 1, 2)  # training seeds (also the evaluation's policy-noise seed)
+    delays: tuple[int, ...] = (0, 2, 4)  # control steps one inference takes
+    modes: tuple[str, ...] = EXECUTIONS
+    references: tuple[str, ...] = RTC_REFERENCES  # the rtc reference options run for a model with an EAR
+    data: str = ""  # the training data; "" = OUT/data, collected like the quickstart's (tasks x demos)
+    tasks: tuple[str, ...] = mw.DEFAULT_TASKS
+    demos: int = 25
+    budget: Budget = GridConfig().budget  # the grid's: 50 episodes per task (configurations 0-49 of the split)
+    records: str = ""  # one JSON record per cell; "" = OUT/delay_records
+    reports: str = ""  # where NAME.md and NAME.json go; "" = OUT
+    train: bool = True  # False: a cell without a finished checkpoint is an error (OUT trained by another process)
+    resamples: int = 10_000  # bootstrap replicates
+    plan: bool = False  # list the cells and conditions and what is recorded; run nothing
+
+    def __post_init__(self) -> None:
+        unknown = [m for m in self.models if m not in PRESETS]
+        if unknown:
+            raise ValueError(f"unknown model presets {unknown}; known presets: {', '.join(PRESETS)}")
+        if not self.models or not self.seeds or not self.delays:
+            raise ValueError("at least one model, seed and delay")
+        if any(d < 0 for d in self.delays):
+            raise ValueError(f"delays {list(self.delays)} must be >= 0")
+        if "sync" not in self.modes or set(self.modes) - set(EXECUTIONS):
+            raise ValueError(f"modes {list(self.modes)}: sync (every comparison's baseline) and any of "
+                             f"{', '.join(EXECUTIONS[1:])}")  # fmt: skip
+        if not self.references or set(self.references) - set(RTC_REFERENCES):
+            raise ValueError(f"references {list(self.references)}: choose from {', '.join(RTC_REFERENCES)}")
+
+    def grid(self) -> GridConfig:
+        """The grid whose scratch, official-recipe cells these are."""
+        return GridConfig(out=self.out, models=self.models, baseline=self.models[0], inits=("scratch",),
+                          recipes=("official",), seeds=self.seeds, data=self.data, tasks=self.tasks,
+                          demos=self.demos, budget=self.budget)  # fmt: skip
+
+    def cell(self, model: str, seed: int) -> Cell:
+        return grid_cell(self.grid(), model, "scratch", "official", seed)
+
+
+def conditions(cfg: DelayConfig, model: str) -> list[Condition]:
+    """The conditions of MODEL, by delay: sync first, then naive, then rtc (per reference option with an EAR)."""
+    ear = make_config(model, "tiny").use_ear
+    out = []
+    for d in cfg.delays:
+        for mode in cfg.modes:
+            if mode == "naive" and d == 0:
+                continue
+            if mode == "rtc" and ear:
+                out += [Condition("rtc", d, ref) for ref in cfg.references]
+            else:
+                out.append(Condition(mode, d))
+    return out
+
+
+# ------------------------------------------------------------------------------------------------ records
+def read_delay_record(path: Path) -> dict | None:
+    """The record at PATH, None when there is none; a file that is not a delay record of this version is an
+    error naming it."""
+    if not path.is_file():
+        return None
+    record = read_json(path, RecordError)
+    if record.get("version") != VERSION or record.get("kind") != KIND or not isinstance(record.get("key"), dict):
+        raise RecordError(f"{path}: not an acot delay record of version {VERSION} (move it away to rerun the cell)")
+    runs = record.get("conditions")
+    if not isinstance(runs, dict):
+        raise RecordError(f"{path}: 'conditions' must be an object (condition name -> its evaluation)")
+    for name, run in runs.items():
+        outcomes = run.get("outcomes") if isinstance(run, dict) else None
+        if not isinstance(outcomes, list) or not all(isinstance(o, list) and len(o) == 3 for o in outcomes):
+            raise RecordError(f"{path}: conditions.{name}.outcomes must be a list of [task, episode, success]")
+        if not isinstance(run.get("settings"), dict) or set(run["settings"]) != set(EXECUTION_DEFAULTS):
+            raise RecordError(f"{path}: conditions.{name}.settings must hold {', '.join(EXECUTION_DEFAULTS)}")
+        jumps = run.get("jumps")
+        if jumps is not None and (not isinstance(jumps, dict) or set(jumps) != set(JUMP_KEYS)):
+            raise RecordError(f"{path}: conditions.{name}.jumps must be null or hold {', '.join(JUMP_KEYS)}")
+    return record
+
+
+def condition_result(evaluation: dict, seconds: float | None) -> dict:
+    """An evaluation's results -> what a record keeps of it: the outcomes, the pooled jump sums (None when an
+    episode was evaluated without them), the held steps and the mean episode length."""
+    episodes = evaluation["episodes"]
+    jumps = None
+    if all("jumps" in e for e in episodes):
+        jumps = {k: sum(e["jumps"][k] for e in episodes) for k in JUMP_KEYS}
+        jumps = {k: int(v) if k.endswith("_n") else float(v) for k, v in jumps.items()}
+    return {"outcomes": sorted([e["task"], int(e["episode"]), bool(e["success"])] for e in episodes),
+            "jumps": jumps, "held": int(sum(e.get("held", 0) for e in episodes)),
+            "mean_length": float(np.mean([e["length"] for e in episodes])), "eval_s": seconds}  # fmt: skip
+
+
+class DelayCells:
+    """The cells' records, checked against this run's settings, and the work that fills their missing conditions."""
+
+    def __init__(self, cfg: DelayConfig, progress: bool):
+        self.cfg, self.progress = cfg, progress
+        self.root = Path(cfg.out)
+        self.records_dir = Path(cfg.records) if cfg.records else self.root / "delay_records"
+        self.data_dir = Path(cfg.data) if cfg.data else self.root / "data"
+        if self.records_dir.exists() and not self.records_dir.is_dir():
+            raise RecordError(f"--records {self.records_dir} is a file, not a folder of cell records")
+        if cfg.reports and Path(cfg.reports).exists() and not Path(cfg.reports).is_dir():
+            raise ValueError(f"--reports {cfg.reports} is a file, not a folder for the reports")
+        self.records: dict[str, dict] = {}
+        self._data_fp: str | None = None
+
+    def path(self, folder: str) -> Path:
+        return self.records_dir / f"{folder}.json"
+
+    def data(self) -> tuple[Path, str]:
+        """The training data (collected unless given or there) and its fingerprint."""
+        if self._data_fp is None:
+            if not self.cfg.data:
+                ensure_dataset(self.data_dir, self.cfg.tasks, self.cfg.demos, self.cfg.budget.workers, self.progress)
+            self._data_fp = data_fingerprint(self.data_dir)
+        return self.data_dir, self._data_fp
+
+    def key(self, cell: Cell, data_fp: str | None) -> dict:
+        return cell_key(self.cfg.grid(), cell, "scratch", data_fp, None)
+
+    def checkpoint(self, cell: Cell) -> Path:
+        """The cell's final checkpoint: trained (or resumed) here, or with --no-train the one already there."""
+        from acot.checkpoints import latest_checkpoint
+
+        out = self.root / "cells" / cell.folder
+        if self.cfg.train:
+            return train_cell(cell, self.data()[0], out, self.cfg.budget, self.progress)
+        last = latest_checkpoint(out / "train")
+        if not finished(last, self.cfg.budget.steps):
+            raise RecordError(f"{out / 'train'} has no finished {self.cfg.budget.steps}-step checkpoint (latest: "
+                              f"{last.name if last else 'none'}) and --no-train is set: let its training finish, "
+                              "or run with --train")  # fmt: skip
+        return last
+
+    def eval_dir(self, cell: Cell, condition: Condition) -> Path:
+        folder = self.root / "cells" / cell.folder
+        return folder / "eval" if condition == Condition("sync", 0) else folder / "delay" / condition.name
+
+    def run(self) -> dict[str, dict]:
+        """Every cell's record with every condition, read or evaluated (each one recorded as it finishes)."""
+        here = self.data_dir / "meta" / "info.json"
+        data_fp = data_fingerprint(self.data_dir) if here.is_file() else None
+        todo: list[tuple[Cell, list[Condition]]] = []
+        for model in self.cfg.models:
+            for seed in self.cfg.seeds:
+                cell = self.cfg.cell(model, seed)
+                record = read_delay_record(self.path(cell.folder))
+                if record is not None:
+                    check_key(self.path(cell.folder), record, self.key(cell, data_fp))
+                    for name, run in record["conditions"].items():
+                        ours = next((c for c in conditions(self.cfg, model) if c.name == name), None)
+                        if ours is not None and run["settings"] != ours.settings():
+                            raise RecordError(f"{self.path(cell.folder)}: condition {name} was run with "
+                                              f"{run['settings']}, not {ours.settings()}")  # fmt: skip
+                    self.records[cell.folder] = record
+                missing = [c for c in conditions(self.cfg, model) if c.name not in (record or {}).get("conditions", {})]
+                if missing:
+                    todo.append((cell, missing))
+        agreed = agreed_fingerprints(self.records)["data"]
+        for cell, missing in todo:
+            ckpt = self.checkpoint(cell)
+            fp = self.data()[1]
+            if agreed is not None and fp != agreed:
+                raise RecordError(f"the data here ({fp}) is not the data of the records in {self.records_dir} "
+                                  f"({agreed}): one report needs one dataset")  # fmt: skip
+            for condition in missing:
+                plain = eval_config(self.cfg.tasks, self.cfg.budget, cell.seed)
+                ev = dataclasses.replace(plain, **condition.settings())
+                out = self.eval_dir(cell, condition)
+                had = (out / "results.json").is_file()
+                start = time.perf_counter()
+                evaluation = evaluate_cached(str(ckpt), ev, out, self.progress)
+                seconds = None if had else time.perf_counter() - start
+                self._add(cell, fp, condition, condition_result(evaluation, seconds))
+        return self.records
+
+    def _add(self, cell: Cell, data_fp: str, condition: Condition, result: dict) -> None:
+        record = self.records.get(cell.folder) or {"version": VERSION, "kind": KIND, "cell": cell.folder,
+                                                   "key": self.key(cell, data_fp), "conditions": {}}  # fmt: skip
+        runs = {**record["conditions"], condition.name: {"settings": condition.settings(), **result}}
+        record = {**record, "recorded_by": code_version(), "conditions": dict(sorted(runs.items()))}
+        self.records_dir.mkdir(parents=True, exist_ok=True)
+        write_json(self.path(cell.folder), json.loads(json.dumps(record, default=float)))
+        self.records[cell.folder] = record
+
+
+# ------------------------------------------------------------------------------------------------ report
+def _fmt(x: float | None, scale: float = 100, sign: bool = False, digits: int = 1) -> str:
+    if x is None or not np.isfinite(x):
+        return "-"
+    return f"{scale * x:{'+' if sign else ''}.{digits}f}"
+
+
+def delay_tables(cfg: DelayConfig, records: dict[str, dict]) -> tuple[str, dict]:
+    """The records of every cell -> (markdown table, numbers). A row is a model x condition with all its seeds
+    recorded; its success is compared with sync at the same delay (sync rows: with sync at delay 0), paired over
+    seeds (t over seeds, Holm across the table) and pooled (two-way bootstrap, McNemar); the jumps pool every
+    seed's episodes."""
+    rows, missing = [], []
+    for model in cfg.models:
+        runs = {}
+        for condition in conditions(cfg, model):
+            per_seed = [records.get(cfg.cell(model, s).folder, {}).get("conditions", {}).get(condition.name)
+                        for s in cfg.seeds]  # fmt: skip
+            if any(r is None for r in per_seed):
+                missing.append(f"{model} {condition.name}")
+                continue
+            runs[condition] = per_seed
+        for condition, per_seed in runs.items():
+            base = Condition("sync", condition.delay if condition.execution != "sync" else 0)
+            rows.append(_row(model, condition, per_seed, runs.get(base) if base != condition else None, base, cfg))
+    adjusted = holm([r["vs"]["seeds"]["p"] if r.get("vs") else None for r in rows])
+    for row, p in zip(rows, adjusted, strict=True):
+        if row.get("vs"):
+            row["vs"]["seeds"]["p_holm"] = p
+    head = ("| model | d | execution | success [95% CI] | vs | paired over seeds [95% CI] | p | Holm p | pooled "
+            "[95% CI] | McNemar p | jump at switch | jump within | ratio | held steps |")  # fmt: skip
+    lines = [head, "|" + "---|" * 14]
+    for r in rows:
+        m, lo, hi = r["success"]["mean"], *r["success"]["ci95"]
+        cells = [r["model"], str(r["delay"]), r["label"], f"{_fmt(m)} [{_fmt(lo)}, {_fmt(hi)}]"]
+        vs = r.get("vs")
+        if vs is None:
+            cells += ["-"] * 6
+        else:
+            s, p = vs["seeds"], vs["pooled"]
+            cells += [vs["against"], _interval(s), _p(s["p"]), _p(s["p_holm"]), _interval(p), _p(p["mcnemar"]["p"])]
+        j = r["jumps"]
+        cells += [_fmt(j["switch"], 1, digits=3), _fmt(j["within"], 1, digits=3), _fmt(j["ratio"], 1, digits=2),
+                  f"{r['held_per_episode']:.1f}"]  # fmt: skip
+        lines.append("| " + " | ".join(cells) + " |")
+    if missing:
+        lines += ["", f"Not yet recorded for every seed {list(cfg.seeds)}: {', '.join(missing)}."]
+    return "\n".join(lines), {"rows": rows, "missing": missing}
+
+
+def _interval(d: dict) -> str:
+    """A difference {"mean", "ci95"} in percentage points."""
+    return f"{_fmt(d['mean'], sign=True)} [{_fmt(d['ci95'][0], sign=True)}, {_fmt(d['ci95'][1], sign=True)}]"
+
+
+def _p(p: float | None) -> str:
+    return "-" if p is None else f"{p:.2g}"
+
+
+def _outcomes(run: dict) -> tuple[list, np.ndarray]:
+    pairs = sorted((t, int(e), bool(s)) for t, e, s in run["outcomes"])
+    return [(t, e) for t, e, _ in pairs], np.array([s for *_, s in pairs], dtype=np.float64)
+
+
+def _row(model: str, condition: Condition, per_seed: list[dict], base: list[dict] | None, base_condition: Condition,
+         cfg: DelayConfig) -> dict:  # fmt: skip
+    configs, _ = _outcomes(per_seed[0])
+    a = np.stack([_outcomes(r)[1] for r in per_seed])
+    if any(_outcomes(r)[0] != configs for r in per_seed):
+        raise RecordError(f"{model} {condition.name}: the seeds' records hold different episode configurations")
+    rates = a.mean(axis=1).tolist()
+    m, lo, hi = mean_interval(rates)
+    jumps = [r["jumps"] for r in per_seed]
+    row = {"model": model, "condition": condition.name, "label": condition.label, "delay": condition.delay,
+           "settings": condition.settings(), "per_seed": rates, "success": {"mean": m, "ci95": [lo, hi]},
+           "jumps": pooled_jumps(jumps) if all(j is not None for j in jumps) else
+           {"switch": None, "within": None, "ratio": None},
+           "held_per_episode": sum(r["held"] for r in per_seed) / a.size}  # fmt: skip
+    if base is not None:
+        if any(_outcomes(r)[0] != configs for r in base):
+            raise RecordError(f"{model} {condition.name} and {base_condition.name} hold different episode "
+                              "configurations")  # fmt: skip
+        b = np.stack([_outcomes(r)[1] for r in base])
+        strata = [t for t, _ in configs]
+        pooled = paired_bootstrap(a, b, strata, cfg.resamples) | {"mcnemar": mcnemar_exact(a, b)}
+        row["vs"] = {"against": f"sync d={base_condition.delay}", "seeds": paired_over_seeds(rates, b.mean(axis=1)
+                     .tolist()), "pooled": pooled}  # fmt: skip
+    return row
+
+
+def delay(cfg: DelayConfig, progress: bool = True) -> dict:
+    """Evaluate (or read from records) every cell x condition, then write REPORTS/NAME.md and .json -> {"table",
+    "numbers"} ({"cells"} with --plan)."""
+    cells = DelayCells(cfg, progress)
+    if cfg.plan:
+        lines, todo = [], 0
+        for model in cfg.models:
+            for seed in cfg.seeds:
+                cell = cfg.cell(model, seed)
+                record = read_delay_record(cells.path(cell.folder)) or {"conditions": {}}
+                left = [c.name for c in conditions(cfg, model) if c.name not in record["conditions"]]
+                todo += len(left)
+                lines.append(f"{cell.folder:40s} recorded {len(record['conditions'])}; to run: {' '.join(left) or '-'}")
+        print("\n".join(lines) + f"\n{todo} evaluations to run (records: {cells.records_dir})")
+        return {"cells": lines}
+    records = cells.run()
+    table, numbers = delay_tables(cfg, records)
+    data_fp = agreed_fingerprints(records)["data"]
+    budget = cfg.budget
+    header = (f"# {cfg.name}\n\nMeta-World {', '.join(cfg.tasks)}: configurations 0-{budget.eval_episodes - 1} of "
+              f"the evaluation split per task, replan every {budget.replan} steps, {budget.max_steps}-step limit; "
+              f"cells trained from scratch with the official recipe on data {data_fp}, {budget.steps} steps at "
+              f"batch {budget.batch_size}, seeds {list(cfg.seeds)}. {DELAY_NOTES}\n\n")  # fmt: skip
+    reports = Path(cfg.reports) if cfg.reports else cells.root
+    reports.mkdir(parents=True, exist_ok=True)
+    for suffix, text in ((".md", header + table + "\n"), (".json", json.dumps(numbers, indent=2, default=float))):
+        tmp = reports / f".{cfg.name}{suffix}.tmp"
+        tmp.write_text(text)
+        tmp.replace(reports / f"{cfg.name}{suffix}")
+    print(table)
+    print(f"report: {reports / (cfg.name + '.md')}")
+    return {"table": table, "numbers": numbers}
+
+
+DELAY_NOTES = (
+    "d: control steps one inference takes; sync holds still (zero xyz delta, gripper command kept) for d steps at "
+    "every request, naive and rtc keep executing the previous chunk and switch to the new one at its step d (the "
+    "first chunk of an episode is waited for in every mode). Success: mean over seeds with a Student-t 95% "
+    "interval; vs: the row it is paired with by seed and configuration (sync at the same d; sync rows: sync at "
+    "d=0); paired over seeds: t over the seeds' success differences, Holm-adjusted across the table; pooled: "
+    "two-way bootstrap over seeds and configurations and McNemar's exact p over all pairs (counts a seed's luck as "
+    "evidence). Jumps: mean |a_t - a_{t-1}| over the 4 action dims at chunk switches and within chunks, pooled "
+    "over every seed's episodes, held steps left out; held steps: per episode."
+)
+
+
+def delay_block(records: Path, cfg: DelayConfig | None = None, shown: str = "") -> str:
+    """The docs' table from the committed records in RECORDS (named SHOWN in the text; no checkpoints, no data), or
+    a line saying there are none yet."""
+    cfg = cfg or DelayConfig()
+    found = {}
+    for model in cfg.models:
+        for seed in cfg.seeds:
+            folder = cfg.cell(model, seed).folder
+            record = read_delay_record(records / f"{folder}.json")
+            if record is not None:
+                found[folder] = record
+    if not found:
+        return (f"No records yet in `{shown or records}/`: run `acot grid delay` (above) and commit its "
+                "records; this table is built from them.")  # fmt: skip
+    keys = [{k: v for k, v in r["key"].items() if k not in ("model", "seed", "freeze_llm")} for r in found.values()]
+    if any(k != keys[0] for k in keys[1:]):
+        raise RecordError(f"the delay records in {records} were made under different settings")
+    table, _ = delay_tables(cfg, found)
+    ep = keys[0]["episodes"]
+    return (f"Success (%) on {', '.join(ep['tasks'])}, {ep['episodes']} configurations per task, "
+            f"{keys[0]['budget']['steps']} training steps, data {keys[0]['data']}, seeds {list(cfg.seeds)}. "
+            f"{DELAY_NOTES}\n\n{table}")  # fmt: skip
