@@ -386,6 +386,13 @@ DELAY_NOTES = (
 )
 
 
+def _shared(key: dict) -> dict:
+    """A record's key without what tells its cells apart (the model, its recipe and the seed, which also seeds
+    the evaluation's policy noise)."""
+    out = {k: v for k, v in key.items() if k not in ("model", "seed", "freeze_llm")}
+    return out | {"episodes": {k: v for k, v in out.get("episodes", {}).items() if k != "seed"}}
+
+
 def delay_block(records: Path, cfg: DelayConfig | None = None, shown: str = "") -> str:
     """The docs' table from the committed records in RECORDS (named SHOWN in the text; no checkpoints, no data), or
     a line saying there are none yet."""
@@ -400,9 +407,10 @@ def delay_block(records: Path, cfg: DelayConfig | None = None, shown: str = "") 
     if not found:
         return (f"No records yet in `{shown or records}/`: run `acot grid delay` (above) and commit its "
                 "records; this table is built from them.")  # fmt: skip
-    keys = [{k: v for k, v in r["key"].items() if k not in ("model", "seed", "freeze_llm")} for r in found.values()]
-    if any(k != keys[0] for k in keys[1:]):
-        raise RecordError(f"the delay records in {records} were made under different settings")
+    keys = [_shared(r["key"]) for r in found.values()]
+    differ = sorted({k for key in keys[1:] for k in set(key) | set(keys[0]) if key.get(k) != keys[0].get(k)})
+    if differ:
+        raise RecordError(f"the delay records in {records} were made under different settings ({differ})")
     table, _ = delay_tables(cfg, found)
     ep = keys[0]["episodes"]
     return (f"Success (%) on {', '.join(ep['tasks'])}, {ep['episodes']} configurations per task, "

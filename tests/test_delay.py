@@ -1,0 +1,229 @@
+"""`acot grid delay`: its conditions, records and report (on hand-made records), and the driver end to end on a
+tiny setup (train, evaluate every condition, record, resume, rebuild from records alone)."""
+
+import dataclasses
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from acot.eval.stats import holm, paired_over_seeds
+from acot.experiments.cells import Budget
+from acot.experiments.delay import (
+    Condition,
+    DelayConfig,
+    conditions,
+    delay,
+    delay_block,
+    delay_tables,
+    read_delay_record,
+)
+from acot.experiments.grid import cell_key
+from acot.experiments.records import RecordError
+
+TINY = Budget(steps=2, batch_size=4, warmup_steps=1, eval_episodes=2, max_steps=8, workers=1, videos=0)
+TASKS = ("reach-v3", "drawer-close-v3")
+
+
+def test_conditions_per_model():
+    cfg = DelayConfig()
+    assert [c.name for c in conditions(cfg, "pi05")] == ["sync_d0", "rtc_d0", "sync_d2", "naive_d2", "rtc_d2",
+                                                         "sync_d4", "naive_d4", "rtc_d4"]  # fmt: skip
+    acot = [c.name for c in conditions(cfg, "acot")]
+    assert acot[:3] == ["sync_d0", "rtc_head_only_d0", "rtc_ear_and_head_d0"] and len(acot) == 11
+    assert "naive_d0" not in acot  # naive at delay 0 is sync (tests/eval/test_execution.py)
+    assert Condition("rtc", 2, "head_only").settings() == {"execution": "rtc", "delay": 2, "rtc_reference": "head_only"}
+    assert cfg.cell("pi05", 1).folder == "pi05-scratch-llm_trained_seed1"
+    assert cfg.cell("acot", 2).folder == "acot-scratch-llm_frozen_seed2"
+    for kwargs, problem in (({"modes": ("naive",)}, "sync"), ({"delays": (-1,)}, "delays"),
+                            ({"references": ("both",)}, "references"), ({"models": ("pi9",)}, "unknown")):  # fmt: skip
+        with pytest.raises(ValueError, match=problem):
+            DelayConfig(**kwargs)
+
+
+def _records(cfg: DelayConfig, folder: Path, success, jumps) -> None:
+    """Hand-made records: success(model, seed, condition, task, episode) -> bool; jumps(model, condition) -> sums."""
+    folder.mkdir(parents=True, exist_ok=True)
+    for model in cfg.models:
+        for seed in cfg.seeds:
+            cell = cfg.cell(model, seed)
+            runs = {c.name: {"settings": c.settings(), "held": 2 * c.delay * (c.execution == "sync"),
+                             "outcomes": [[t, e, success(model, seed, c, t, e)] for t in cfg.tasks for e in range(4)],
+                             "jumps": jumps(model, c), "mean_length": 100.0, "eval_s": 1.0}
+                    for c in conditions(cfg, model)}  # fmt: skip
+            record = {"version": 1, "kind": "delay", "cell": cell.folder, "recorded_by": "",
+                      "key": cell_key(cfg.grid(), cell, "scratch", "f" * 16, None), "conditions": runs}  # fmt: skip
+            (folder / f"{cell.folder}.json").write_text(json.dumps(record))
+
+
+def _success(model, seed, c, task, e):
+    # sync d=0 wins episodes 0-2; rtc loses one of them less than naive; each seed differs by one episode.
+    wins = {"sync": 3 - (c.delay > 0), "naive": 1, "rtc": 2}[c.execution]
+    return e < wins or (seed == 1 and e == 3 and task == "reach-v3")
+
+
+def _jumps(model, c):
+    switch = {"sync": 0.4, "naive": 0.8, "rtc": 0.2}[c.execution]
+    return {"switch_sum": switch * 10, "switch_n": 10, "within_sum": 0.2 * 40, "within_n": 40}
+
+
+def test_the_report_pairs_each_condition_with_sync_at_its_delay(tmp_path):
+    cfg = DelayConfig(delays=(0, 2), tasks=TASKS, resamples=500)
+    _records(cfg, tmp_path, _success, _jumps)
+    records = {p.stem: read_delay_record(p) for p in tmp_path.iterdir()}
+    table, numbers = delay_tables(cfg, records)
+    rows = {(r["model"], r["condition"]): r for r in numbers["rows"]}
+    assert len(rows) == 5 + 7 and not numbers["missing"]
+    rate = lambda wins, seed: (2 * wins + (seed == 1)) / 8  # noqa: E731
+    naive = rows[("pi05", "naive_d2")]
+    assert naive["per_seed"] == [rate(1, s) for s in range(3)] and naive["vs"]["against"] == "sync d=2"
+    want = paired_over_seeds([rate(1, s) for s in range(3)], [rate(2, s) for s in range(3)])
+    assert naive["vs"]["seeds"]["mean"] == pytest.approx(-0.25) == pytest.approx(want["mean"])
+    assert naive["vs"]["pooled"]["mcnemar"]["a_only"] == 0 and naive["vs"]["pooled"]["mcnemar"]["b_only"] == 6
+    assert rows[("pi05", "sync_d2")]["vs"]["against"] == "sync d=0" and "vs" not in rows[("pi05", "sync_d0")]
+    assert rows[("acot", "rtc_ear_and_head_d0")]["vs"]["against"] == "sync d=0"
+    # Holm over every paired comparison of the table (all but the two sync d=0 rows).
+    ps = [r["vs"]["seeds"]["p"] if "vs" in r else None for r in numbers["rows"]]
+    assert sum(p is not None for p in ps) == 10
+    assert [r["vs"]["seeds"]["p_holm"] for r in numbers["rows"] if "vs" in r] == [p for p in holm(ps) if p is not None]
+    # The jumps pool the seeds' sums: switch over within.
+    assert naive["jumps"]["switch"] == pytest.approx(0.8) and naive["jumps"]["ratio"] == pytest.approx(4.0)
+    assert rows[("pi05", "sync_d2")]["held_per_episode"] == 4 / 8
+    line = next(x for x in table.splitlines() if x.startswith("| pi05 | 2 | naive |"))
+    assert "| sync d=2 | -25.0 [" in line and line.endswith("| 0.800 | 0.200 | 4.00 | 0.0 |")
+    assert "| acot | 2 | rtc (ear_and_head) |" in table
+    # A condition some seed lacks is named, not shown; its comparisons are left out.
+    record = json.loads((tmp_path / "acot-scratch-llm_frozen_seed2.json").read_text())
+    del record["conditions"]["sync_d2"]
+    (tmp_path / "acot-scratch-llm_frozen_seed2.json").write_text(json.dumps(record))
+    records = {p.stem: read_delay_record(p) for p in tmp_path.iterdir()}
+    table, numbers = delay_tables(cfg, records)
+    assert numbers["missing"] == ["acot sync_d2"] and "Not yet recorded for every seed [0, 1, 2]: acot sync_d2" in table
+    assert "vs" not in {(r["model"], r["condition"]): r for r in numbers["rows"]}[("acot", "naive_d2")]
+
+
+def test_the_docs_block_rebuilds_from_records_or_says_there_are_none(tmp_path):
+    cfg = DelayConfig(delays=(0, 2), tasks=TASKS, resamples=500)
+    assert delay_block(tmp_path / "delay", cfg, "results/research/delay").startswith(
+        "No records yet in `results/research/delay/`"
+    )
+    _records(cfg, tmp_path / "delay", _success, _jumps)
+    block = delay_block(tmp_path / "delay", cfg)
+    assert block.startswith("Success (%) on reach-v3, drawer-close-v3, 50 configurations per task, 2000 training")
+    assert delay_tables(cfg, {p.stem: read_delay_record(p) for p in (tmp_path / "delay").iterdir()})[0] in block
+    record = json.loads((tmp_path / "delay" / "pi05-scratch-llm_trained_seed0.json").read_text())
+    record["key"]["budget"]["steps"] = 1
+    (tmp_path / "delay" / "pi05-scratch-llm_trained_seed0.json").write_text(json.dumps(record))
+    with pytest.raises(RecordError, match=r"made under different settings \(\['budget'\]\)"):
+        delay_block(tmp_path / "delay", cfg)
+
+
+def test_bad_records_are_named(tmp_path):
+    path = tmp_path / "pi05-scratch-llm_trained_seed0.json"
+    assert read_delay_record(path) is None
+    good = {"version": 1, "kind": "delay", "key": {}, "conditions": {"sync_d0": {
+        "settings": {"execution": "sync", "delay": 0, "rtc_reference": ""}, "outcomes": [["reach-v3", 0, True]],
+        "jumps": None}}}  # fmt: skip
+    path.write_text(json.dumps(good))
+    assert read_delay_record(path)["conditions"]["sync_d0"]["outcomes"] == [["reach-v3", 0, True]]
+    grid_record = {"version": 1, "key": {}, "outcomes": []}
+    cases = [(grid_record, "not an acot delay record"),
+             ({**good, "conditions": []}, "'conditions' must be an object"),
+             ({**good, "conditions": {"sync_d0": {**good["conditions"]["sync_d0"], "outcomes": [[1, 2]]}}},
+              "conditions.sync_d0.outcomes must be"),
+             ({**good, "conditions": {"sync_d0": {**good["conditions"]["sync_d0"], "settings": {}}}},
+              "conditions.sync_d0.settings must hold execution, delay, rtc_reference"),
+             ({**good, "conditions": {"sync_d0": {**good["conditions"]["sync_d0"], "jumps": {"switch_sum": 1}}}},
+              "conditions.sync_d0.jumps must be null or hold")]  # fmt: skip
+    for record, problem in cases:
+        path.write_text(json.dumps(record))
+        with pytest.raises(RecordError, match=rf"pi05-scratch-llm_trained_seed0.json: {problem}"):
+            read_delay_record(path)
+    path.write_text("{not json")
+    with pytest.raises(RecordError, match="seed0.json: not valid JSON"):
+        read_delay_record(path)
+
+
+# ---------------------------------------------------------------------------------------------- end to end
+@pytest.fixture(scope="module")
+def finished(tmp_path_factory):
+    root = tmp_path_factory.mktemp("delay")
+    cfg = DelayConfig(out=str(root / "out"), seeds=(0,), delays=(0, 2), tasks=("reach-v3",), demos=1, budget=TINY,
+                      resamples=200)  # fmt: skip
+    return cfg, delay(cfg, progress=False)
+
+
+def _no_work(monkeypatch):
+    import acot.eval.rollout
+    import acot.sim.collect
+    import acot.training.train
+
+    monkeypatch.setattr(acot.training.train, "train", lambda *a, **k: pytest.fail("trained a recorded cell"))
+    monkeypatch.setattr(acot.eval.rollout, "evaluate", lambda *a, **k: pytest.fail("evaluated a recorded condition"))
+    monkeypatch.setattr(acot.sim.collect, "collect", lambda *a, **k: pytest.fail("collected for a recorded cell"))
+
+
+def test_the_driver_trains_the_grid_cells_evaluates_every_condition_and_records_it(finished, tmp_path, monkeypatch):
+    cfg, result = finished
+    out = Path(cfg.out)
+    cells = out / "cells"
+    assert sorted(p.name for p in cells.iterdir()) == ["acot-scratch-llm_frozen_seed0", "pi05-scratch-llm_trained_seed0"]
+    pi05 = cells / "pi05-scratch-llm_trained_seed0"
+    assert (pi05 / "train" / "step_000002").is_dir()
+    # Sync at delay 0 is the grid's own evaluation; the others have a folder each.
+    assert sorted(p.name for p in (pi05 / "delay").iterdir()) == ["naive_d2", "rtc_d0", "rtc_d2", "sync_d2"]
+    saved = json.loads((pi05 / "delay" / "naive_d2" / "results.json").read_text())
+    assert (saved["config"]["execution"], saved["config"]["delay"]) == ("naive", 2)
+    assert json.loads((pi05 / "eval" / "results.json").read_text())["config"]["execution"] == "sync"
+    acot_runs = sorted(p.name for p in (cells / "acot-scratch-llm_frozen_seed0" / "delay").iterdir())
+    assert acot_runs == ["naive_d2", "rtc_ear_and_head_d0", "rtc_ear_and_head_d2", "rtc_head_only_d0",
+                         "rtc_head_only_d2", "sync_d2"]  # fmt: skip
+    record = read_delay_record(out / "delay_records" / "pi05-scratch-llm_trained_seed0.json")
+    assert record["key"]["model"] == "pi05" and record["key"]["episodes"]["episodes"] == 2 and record["key"]["data"]
+    run = record["conditions"]["sync_d2"]
+    assert [o[:2] for o in run["outcomes"]] == [["reach-v3", 0], ["reach-v3", 1]]
+    # Sync at delay 2 with an 8-step limit: 2 held steps per request, the episodes end at the limit or earlier.
+    assert run["held"] >= 2 * 2 and run["jumps"]["switch_n"] + run["jumps"]["within_n"] > 0
+    assert len(result["numbers"]["rows"]) == 5 + 7 and (out / "delay.md").read_text().endswith(result["table"] + "\n")
+    # A rerun reads every condition back; records alone (a fresh OUT, no data, no checkpoints) give the same table.
+    _no_work(monkeypatch)
+    assert delay(cfg, progress=False)["table"] == result["table"]
+    records = tmp_path / "records"
+    shutil.copytree(out / "delay_records", records)
+    fresh = dataclasses.replace(cfg, out=str(tmp_path / "fresh"), records=str(records))
+    assert delay(fresh, progress=False)["table"] == result["table"]
+    # Another budget or episode set is refused by name; so is a condition recorded under other settings.
+    with pytest.raises(RecordError, match=r"made under other settings \(budget: recorded .*'steps': 2"):
+        delay(dataclasses.replace(fresh, budget=dataclasses.replace(TINY, steps=3)), progress=False)
+    with pytest.raises(RecordError, match=r"made under other settings \(episodes: recorded"):
+        delay(dataclasses.replace(fresh, budget=dataclasses.replace(TINY, eval_episodes=3)), progress=False)
+    bad = json.loads((records / "pi05-scratch-llm_trained_seed0.json").read_text())
+    bad["conditions"]["naive_d2"]["settings"]["delay"] = 3
+    (records / "pi05-scratch-llm_trained_seed0.json").write_text(json.dumps(bad))
+    with pytest.raises(RecordError, match="condition naive_d2 was run with"):
+        delay(fresh, progress=False)
+
+
+def test_a_new_condition_needs_the_checkpoint_and_no_train_never_trains(finished, tmp_path, monkeypatch):
+    cfg, _ = finished
+    records = tmp_path / "records"
+    shutil.copytree(Path(cfg.out) / "delay_records", records)
+    more = dataclasses.replace(cfg, models=("pi05",), delays=(0, 2, 3), records=str(records))
+    plan = delay(dataclasses.replace(more, plan=True), progress=False)["cells"]
+    assert any("pi05-scratch-llm_trained_seed0" in line and "to run: sync_d3 naive_d3 rtc_d3" in line for line in plan)
+    # Without the checkpoints (a fresh OUT), --no-train refuses to train instead of training.
+    fresh = dataclasses.replace(more, out=str(tmp_path / "fresh"), train=False)
+    with pytest.raises(RecordError, match=r"has no finished 2-step checkpoint .*--no-train is set"):
+        delay(fresh, progress=False)
+    # With them, only the new delay is evaluated.
+    import acot.experiments.delay
+
+    ran = []
+    real = acot.experiments.delay.evaluate_cached
+    monkeypatch.setattr(acot.experiments.delay, "evaluate_cached", lambda p, ev, out, progress: ran.append(out.name)
+                        or real(p, ev, out, progress))  # fmt: skip
+    numbers = delay(dataclasses.replace(more, train=False), progress=False)["numbers"]
+    assert ran == ["sync_d3", "naive_d3", "rtc_d3"]
+    assert len(numbers["rows"]) == 8 and np.isfinite(numbers["rows"][-1]["success"]["mean"])
