@@ -169,7 +169,7 @@ def test_the_driver_trains_the_grid_cells_evaluates_every_condition_and_records_
     cfg, result = finished
     out = Path(cfg.out)
     cells = out / "cells"
-    assert sorted(p.name for p in cells.iterdir()) == ["acot-scratch-llm_frozen_seed0", "pi05-scratch-llm_trained_seed0"]
+    assert sorted(p.name for p in cells.iterdir()) == [cfg.cell("acot", 0).folder, cfg.cell("pi05", 0).folder]
     pi05 = cells / "pi05-scratch-llm_trained_seed0"
     assert (pi05 / "train" / "step_000002").is_dir()
     # Sync at delay 0 is the grid's own evaluation; the others have a folder each.
