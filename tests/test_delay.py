@@ -44,14 +44,15 @@ def test_conditions_per_model():
 
 
 def _records(cfg: DelayConfig, folder: Path, success, jumps) -> None:
-    """Hand-made records: success(model, seed, condition, task, episode) -> bool; jumps(model, condition) -> sums."""
+    """Hand-made records: success(model, seed, condition, task, episode) -> bool; jumps(model, seed, condition) ->
+    its jump sums."""
     folder.mkdir(parents=True, exist_ok=True)
     for model in cfg.models:
         for seed in cfg.seeds:
             cell = cfg.cell(model, seed)
             runs = {c.name: {"settings": c.settings(), "held": 2 * c.delay * (c.execution == "sync"),
                              "outcomes": [[t, e, success(model, seed, c, t, e)] for t in cfg.tasks for e in range(4)],
-                             "jumps": jumps(model, c), "mean_length": 100.0, "eval_s": 1.0}
+                             "jumps": jumps(model, seed, c), "mean_length": 100.0, "eval_s": 1.0}
                     for c in conditions(cfg, model)}  # fmt: skip
             record = {"version": 1, "kind": "delay", "cell": cell.folder, "recorded_by": "",
                       "key": cell_key(cfg.grid(), cell, "scratch", "f" * 16, None), "conditions": runs}  # fmt: skip
@@ -59,13 +60,15 @@ def _records(cfg: DelayConfig, folder: Path, success, jumps) -> None:
 
 
 def _success(model, seed, c, task, e):
-    # sync d=0 wins episodes 0-2; rtc loses one of them less than naive; each seed differs by one episode.
+    # Per task, sync at d=0 wins episodes 0-2, sync at d > 0 and rtc 0-1, naive 0; sync also wins reach-v3's
+    # episode 3 with seed 1, rtc drawer-close-v3's with seed 2 (so the seeds' differences vary).
     wins = {"sync": 3 - (c.delay > 0), "naive": 1, "rtc": 2}[c.execution]
-    return e < wins or (seed == 1 and e == 3 and task == "reach-v3")
+    extra = {"sync": (1, "reach-v3"), "rtc": (2, "drawer-close-v3")}.get(c.execution)
+    return e < wins or (e == 3 and (seed, task) == extra)
 
 
-def _jumps(model, c):
-    switch = {"sync": 0.4, "naive": 0.8, "rtc": 0.2}[c.execution]
+def _jumps(model, seed, c):
+    switch = {"sync": 0.4, "naive": 0.8, "rtc": 0.2}[c.execution] + 0.1 * seed  # seeds 0-2 pool to + 0.1
     return {"switch_sum": switch * 10, "switch_n": 10, "within_sum": 0.2 * 40, "within_n": 40}
 
 
@@ -76,23 +79,26 @@ def test_the_report_pairs_each_condition_with_sync_at_its_delay(tmp_path):
     table, numbers = delay_tables(cfg, records)
     rows = {(r["model"], r["condition"]): r for r in numbers["rows"]}
     assert len(rows) == 5 + 7 and not numbers["missing"]
-    rate = lambda wins, seed: (2 * wins + (seed == 1)) / 8  # noqa: E731
     naive = rows[("pi05", "naive_d2")]
-    assert naive["per_seed"] == [rate(1, s) for s in range(3)] and naive["vs"]["against"] == "sync d=2"
-    want = paired_over_seeds([rate(1, s) for s in range(3)], [rate(2, s) for s in range(3)])
-    assert naive["vs"]["seeds"]["mean"] == pytest.approx(-0.25) == pytest.approx(want["mean"])
-    assert naive["vs"]["pooled"]["mcnemar"]["a_only"] == 0 and naive["vs"]["pooled"]["mcnemar"]["b_only"] == 6
+    assert naive["per_seed"] == [0.25] * 3 and naive["vs"]["against"] == "sync d=2"
+    sync = [0.5, 0.625, 0.5]
+    assert rows[("pi05", "sync_d2")]["per_seed"] == sync
+    want = paired_over_seeds([0.25] * 3, sync)
+    assert naive["vs"]["seeds"]["mean"] == pytest.approx(-0.875 / 3) and naive["vs"]["seeds"]["p"] == want["p"]
+    assert naive["vs"]["pooled"]["mcnemar"]["a_only"] == 0 and naive["vs"]["pooled"]["mcnemar"]["b_only"] == 7
+    assert naive["vs"]["pooled"]["mean"] == pytest.approx(-7 / 24)
     assert rows[("pi05", "sync_d2")]["vs"]["against"] == "sync d=0" and "vs" not in rows[("pi05", "sync_d0")]
     assert rows[("acot", "rtc_ear_and_head_d0")]["vs"]["against"] == "sync d=0"
     # Holm over every paired comparison of the table (all but the two sync d=0 rows).
     ps = [r["vs"]["seeds"]["p"] if "vs" in r else None for r in numbers["rows"]]
     assert sum(p is not None for p in ps) == 10
     assert [r["vs"]["seeds"]["p_holm"] for r in numbers["rows"] if "vs" in r] == [p for p in holm(ps) if p is not None]
+    assert any(0 < p < h < 1 for p, h in zip(ps, holm(ps), strict=True) if p is not None)  # the adjustment shows
     # The jumps pool the seeds' sums: switch over within.
-    assert naive["jumps"]["switch"] == pytest.approx(0.8) and naive["jumps"]["ratio"] == pytest.approx(4.0)
+    assert naive["jumps"]["switch"] == pytest.approx(0.9) and naive["jumps"]["ratio"] == pytest.approx(4.5)
     assert rows[("pi05", "sync_d2")]["held_per_episode"] == 4 / 8
     line = next(x for x in table.splitlines() if x.startswith("| pi05 | 2 | naive |"))
-    assert "| sync d=2 | -25.0 [" in line and line.endswith("| 0.800 | 0.200 | 4.00 | 0.0 |")
+    assert "| sync d=2 | -29.2 [" in line and line.endswith("| 0.900 | 0.200 | 4.50 | 0.0 |")
     assert "| acot | 2 | rtc (ear_and_head) |" in table
     # A condition some seed lacks is named, not shown; its comparisons are left out.
     record = json.loads((tmp_path / "acot-scratch-llm_frozen_seed2.json").read_text())
