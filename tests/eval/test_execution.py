@@ -179,3 +179,25 @@ def test_the_hold_action_keeps_a_real_meta_world_arm_still():
         assert np.abs(env.env.data.mocap_pos - target).max() > 5e-3 and np.abs(moved - states[-1]).max() > 5e-4
     finally:
         env.close()
+
+
+def test_the_rtc_reference_reaches_the_policy_in_every_process(monkeypatch):
+    from acot.eval import rollout
+    from acot.models.rtc import RTCConfig
+    from acot.policy import CheckpointPolicy
+
+    made = []
+    monkeypatch.setattr(rollout, "_WORKER", {})
+    monkeypatch.setattr(CheckpointPolicy, "__init__", lambda self, path, rtc=None: made.append((path, rtc)))
+    rollout._init_worker("ckpt", 1, False, "head_only")  # what each worker process runs first
+    rollout.make_policy("ckpt")
+    assert made == [("ckpt", RTCConfig(reference="head_only")), ("ckpt", None)]
+    with pytest.raises(ValueError, match="the policy server at ws://h:1 guides as its `acot serve --rtc-reference`"):
+        rollout.make_policy("ws://h:1", rtc_reference="head_only")
+
+    class Guided(Chunks):
+        rtc = RTCConfig(reference="ear_and_head")
+
+    cfg = EvalConfig(tasks=("reach-v3",), episodes=1, execution="rtc", delay=2, rtc_reference="head_only", videos=0)
+    with pytest.raises(ValueError, match="rtc_reference 'head_only', but the policy given guides 'ear_and_head'"):
+        rollout.evaluate(Guided(), cfg, None, progress=False)

@@ -345,6 +345,8 @@ def delay(cfg: DelayConfig, progress: bool = True) -> dict:
     "numbers"} ({"cells"} with --plan)."""
     cells = DelayCells(cfg, progress)
     if cfg.plan:
+        from acot.checkpoints import latest_checkpoint
+
         lines, todo = [], 0
         for model in cfg.models:
             for seed in cfg.seeds:
@@ -352,7 +354,9 @@ def delay(cfg: DelayConfig, progress: bool = True) -> dict:
                 record = read_delay_record(cells.path(cell.folder)) or {"conditions": {}}
                 left = [c.name for c in conditions(cfg, model) if c.name not in record["conditions"]]
                 todo += len(left)
-                lines.append(f"{cell.folder:40s} recorded {len(record['conditions'])}; to run: {' '.join(left) or '-'}")
+                trained = finished(latest_checkpoint(cells.root / "cells" / cell.folder / "train"), cfg.budget.steps)
+                lines.append(f"{cell.folder:32s} trained={trained} recorded {len(record['conditions'])}; to run: "
+                             f"{' '.join(left) or '-'}")  # fmt: skip
         print("\n".join(lines) + f"\n{todo} evaluations to run (records: {cells.records_dir})")
         return {"cells": lines}
     records = cells.run()
