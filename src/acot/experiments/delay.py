@@ -207,8 +207,8 @@ class DelayCells:
         here = self.data_dir / "meta" / "info.json"
         data_fp = data_fingerprint(self.data_dir) if here.is_file() else None
         todo: list[tuple[Cell, list[Condition]]] = []
-        for model in self.cfg.models:
-            for seed in self.cfg.seeds:
+        for seed in self.cfg.seeds:  # seed by seed: every model's first seed is complete first
+            for model in self.cfg.models:
                 cell = self.cfg.cell(model, seed)
                 record = read_delay_record(self.path(cell.folder))
                 if record is not None:
