@@ -183,8 +183,17 @@ def _p(p: float | None) -> str:
     return "-" if p is None else f"{p:.2g}"
 
 
-GENERATORS: dict[str, Callable[[Path], str]] = {"glance": glance, "memory": memory, "reports": reports}
-PAGES = ("README.md", "docs/scale.md", "results/research/README.md")  # the pages that hold generated blocks
+def delay(root: Path = ROOT) -> str:
+    """The inference-delay table (acot grid delay) from the committed records in results/research/delay."""
+    from acot.experiments.delay import delay_block
+
+    return delay_block(root / RECORDS / "delay", shown=f"{RECORDS}/delay")
+
+
+GENERATORS: dict[str, Callable[[Path], str]] = {"glance": glance, "memory": memory, "reports": reports,
+                                                "delay": delay}  # fmt: skip
+# the pages that hold generated blocks
+PAGES = ("README.md", "docs/scale.md", "docs/evaluation.md", "results/research/README.md")
 _BLOCK = re.compile(r"(<!-- generated: (\w+) \(acot docs\) -->\n)(.*?)(<!-- end generated -->)", re.DOTALL)
 
 
