@@ -177,3 +177,8 @@ def holm(pvalues: list[float | None]) -> list[float | None]:
         running = max(running, min(1.0, (m - rank) * p))
         out[i] = running
     return out
+
+
+def p_text(p: float | None) -> str:
+    """A p-value as the tables print it: two significant digits, "-" where there is none."""
+    return "-" if p is None else f"{p:.2g}"

@@ -27,10 +27,17 @@ import numpy as np
 from acot.config import PRESETS, make_config
 from acot.eval.execution import EXECUTIONS, JUMP_KEYS, pooled_jumps
 from acot.eval.rollout import EXECUTION_DEFAULTS, evaluate_cached
-from acot.eval.stats import holm, mcnemar_exact, mean_interval, paired_bootstrap, paired_over_seeds
+from acot.eval.stats import holm, mcnemar_exact, mean_interval, p_text, paired_bootstrap, paired_over_seeds
 from acot.experiments.cells import Budget, Cell, ensure_dataset, eval_config, finished, train_cell
 from acot.experiments.grid import GridConfig, cell_key, grid_cell
-from acot.experiments.records import RecordError, agreed_fingerprints, check_key, code_version, data_fingerprint
+from acot.experiments.records import (
+    RecordError,
+    agreed_fingerprints,
+    check_folders,
+    check_key,
+    code_version,
+    data_fingerprint,
+)
 from acot.files import read_json, write_json
 from acot.models.rtc import RTC_REFERENCES
 from acot.sim import metaworld as mw
@@ -163,10 +170,7 @@ class DelayCells:
         self.root = Path(cfg.out)
         self.records_dir = Path(cfg.records) if cfg.records else self.root / "delay_records"
         self.data_dir = Path(cfg.data) if cfg.data else self.root / "data"
-        if self.records_dir.exists() and not self.records_dir.is_dir():
-            raise RecordError(f"--records {self.records_dir} is a file, not a folder of cell records")
-        if cfg.reports and Path(cfg.reports).exists() and not Path(cfg.reports).is_dir():
-            raise ValueError(f"--reports {cfg.reports} is a file, not a folder for the reports")
+        check_folders(self.records_dir, cfg.reports)
         self.records: dict[str, dict] = {}
         self._data_fp: str | None = None
 
@@ -290,7 +294,14 @@ def delay_tables(cfg: DelayConfig, records: dict[str, dict]) -> tuple[str, dict]
             cells += ["-"] * 6
         else:
             s, p = vs["seeds"], vs["pooled"]
-            cells += [vs["against"], _interval(s), _p(s["p"]), _p(s["p_holm"]), _interval(p), _p(p["mcnemar"]["p"])]
+            cells += [
+                vs["against"],
+                _interval(s),
+                p_text(s["p"]),
+                p_text(s["p_holm"]),
+                _interval(p),
+                p_text(p["mcnemar"]["p"]),
+            ]
         j = r["jumps"]
         cells += [_fmt(j["switch"], 1, digits=3), _fmt(j["within"], 1, digits=3), _fmt(j["ratio"], 1, digits=2),
                   f"{r['held_per_episode']:.1f}"]  # fmt: skip
@@ -305,10 +316,6 @@ def _interval(d: dict) -> str:
     return f"{_fmt(d['mean'], sign=True)} [{_fmt(d['ci95'][0], sign=True)}, {_fmt(d['ci95'][1], sign=True)}]"
 
 
-def _p(p: float | None) -> str:
-    return "-" if p is None else f"{p:.2g}"
-
-
 def _outcomes(run: dict) -> tuple[list, np.ndarray]:
     pairs = sorted((t, int(e), bool(s)) for t, e, s in run["outcomes"])
     return [(t, e) for t, e, _ in pairs], np.array([s for *_, s in pairs], dtype=np.float64)
@@ -316,10 +323,11 @@ def _outcomes(run: dict) -> tuple[list, np.ndarray]:
 
 def _row(model: str, condition: Condition, per_seed: list[dict], base: list[dict] | None, base_condition: Condition,
          cfg: DelayConfig) -> dict:  # fmt: skip
-    configs, _ = _outcomes(per_seed[0])
-    a = np.stack([_outcomes(r)[1] for r in per_seed])
-    if any(_outcomes(r)[0] != configs for r in per_seed):
+    read = [_outcomes(r) for r in per_seed]
+    configs = read[0][0]
+    if any(c != configs for c, _ in read):
         raise RecordError(f"{model} {condition.name}: the seeds' records hold different episode configurations")
+    a = np.stack([o for _, o in read])
     rates = a.mean(axis=1).tolist()
     m, lo, hi = mean_interval(rates)
     jumps = [r["jumps"] for r in per_seed]
@@ -329,10 +337,11 @@ def _row(model: str, condition: Condition, per_seed: list[dict], base: list[dict
            {"switch": None, "within": None, "ratio": None},
            "held_per_episode": sum(r["held"] for r in per_seed) / a.size}  # fmt: skip
     if base is not None:
-        if any(_outcomes(r)[0] != configs for r in base):
+        read = [_outcomes(r) for r in base]
+        if any(c != configs for c, _ in read):
             raise RecordError(f"{model} {condition.name} and {base_condition.name} hold different episode "
                               "configurations")  # fmt: skip
-        b = np.stack([_outcomes(r)[1] for r in base])
+        b = np.stack([o for _, o in read])
         strata = [t for t, _ in configs]
         pooled = paired_bootstrap(a, b, strata, cfg.resamples) | {"mcnemar": mcnemar_exact(a, b)}
         row["vs"] = {"against": f"sync d={base_condition.delay}", "seeds": paired_over_seeds(rates, b.mean(axis=1)

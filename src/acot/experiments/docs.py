@@ -13,8 +13,9 @@ from pathlib import Path
 
 import numpy as np
 
-from acot.eval.stats import holm, mean_interval, paired_over_seeds
+from acot.eval.stats import holm, mean_interval, p_text, paired_over_seeds
 from acot.experiments.records import RecordError, read_record, record_path
+from acot.experiments.tables import llm_label
 
 ROOT = Path(__file__).resolve().parents[3]
 RECORDS = Path("results/research")
@@ -107,7 +108,7 @@ REPORTS = RECORDS / "reports"
 
 
 def _llm(row: dict) -> str:
-    return "LoRA" if row["recipe"] == "lora" else "frozen" if row["frozen_llm"] else "trained"
+    return llm_label(row["model"], row["recipe"])
 
 
 def reports(root: Path = ROOT) -> str:
@@ -152,13 +153,13 @@ def reports(root: Path = ROOT) -> str:
                 cells += ["-", "-", "-"]
             else:
                 interval = f" [{100 * s['ci95'][0]:+.1f}, {100 * s['ci95'][1]:+.1f}]" if s.get("p") is not None else ""
-                cells += [f"{100 * s['mean']:+.1f}{interval}", _p(s.get("p")), _p(s.get("p_holm"))]
+                cells += [f"{100 * s['mean']:+.1f}{interval}", p_text(s.get("p")), p_text(s.get("p_holm"))]
             pooled = r.get("vs_baseline")
             if pooled is None:
                 cells += ["-", "-"]
             else:
                 lo, hi = pooled["ci95"]
-                cells += [f"{100 * pooled['mean']:+.1f} [{100 * lo:+.1f}, {100 * hi:+.1f}]", _p(r["mcnemar"]["p"])]
+                cells += [f"{100 * pooled['mean']:+.1f} [{100 * lo:+.1f}, {100 * hi:+.1f}]", p_text(r["mcnemar"]["p"])]
             lines.append("| " + " | ".join(cells) + " |")
         errors = numbers.get("action_errors", [])
         labels = {(r["model"], r["init"], r["recipe"]): _llm(r) for r in numbers["rows"]}
@@ -177,10 +178,6 @@ def reports(root: Path = ROOT) -> str:
                 lines.append(f"| {e['model']} | {e['init']} | {llm} | " + " | ".join(cells) + " |")
         lines.append("")
     return "\n".join(lines).rstrip()
-
-
-def _p(p: float | None) -> str:
-    return "-" if p is None else f"{p:.2g}"
 
 
 def delay(root: Path = ROOT) -> str:

@@ -22,6 +22,7 @@ from acot.experiments.records import (
     RecordError,
     agreed_fingerprints,
     base_fingerprint,
+    check_folders,
     check_key,
     data_fingerprint,
     read_record,
@@ -105,10 +106,7 @@ class GridCells:
         self.data_dir = Path(cfg.data) if cfg.data else self.root / "data"
         self.heldout_dir = Path(cfg.heldout) if cfg.heldout else self.root / "heldout"
         self.wants_heldout = bool(cfg.heldout) or cfg.heldout_demos > 0
-        if self.records_dir.exists() and not self.records_dir.is_dir():
-            raise RecordError(f"--records {self.records_dir} is a file, not a folder of cell records")
-        if cfg.reports and Path(cfg.reports).exists() and not Path(cfg.reports).is_dir():
-            raise ValueError(f"--reports {cfg.reports} is a file, not a folder for the reports")
+        check_folders(self.records_dir, cfg.reports)
         self.records: dict[str, dict] = {}
         self._data: Path | None = None
         self._base: Path | None = None

@@ -89,6 +89,14 @@ def record_path(folder: Path, cell_folder: str) -> Path:
     return Path(folder) / f"{cell_folder}.json"
 
 
+def check_folders(records: Path, reports: str) -> None:
+    """--records and --reports must be folders (or not exist yet), never files."""
+    if records.exists() and not records.is_dir():
+        raise RecordError(f"--records {records} is a file, not a folder of cell records")
+    if reports and Path(reports).exists() and not Path(reports).is_dir():
+        raise ValueError(f"--reports {reports} is a file, not a folder for the reports")
+
+
 def read_record(path: Path) -> dict | None:
     """The record at PATH, None when there is none; a file that is not a record of this version is an error."""
     if not path.is_file():

@@ -227,9 +227,10 @@ def lora_effect(cfg: GridConfig, results: dict, mats: dict, boot: dict, numbers:
     rows = []
     for a, b in pairs:
         seeds = paired_over_seeds(mats[a].mean(axis=1).tolist(), mats[b].mean(axis=1).tolist())
+        (rate_a, peak_a), (rate_b, peak_b) = cost(a), cost(b)
         rows.append({"model": a[0], "init": a[1], "versus": list(b), "difference": paired_bootstrap(mats[a], mats[b],
                      **boot), "mcnemar": mcnemar_exact(mats[a], mats[b]), "seeds": seeds,
-                     "samples_per_s": [cost(a)[0], cost(b)[0]], "peak_mib": [cost(a)[1], cost(b)[1]]})  # fmt: skip
+                     "samples_per_s": [rate_a, rate_b], "peak_mib": [peak_a, peak_b]})  # fmt: skip
     for row, adjusted in zip(rows, holm([r["seeds"]["p"] for r in rows]), strict=True):
         row["seeds"]["p_holm"] = adjusted
     numbers["lora_effect"] = rows

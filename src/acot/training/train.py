@@ -292,7 +292,8 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
     # so its EMA is read from the model when a checkpoint is written).
     frozen = {n for n, p in policy.named_parameters() if not p.requires_grad}
     tracked = [] if cfg.ema_decay == 0 else [k for k in policy.state_dict() if k not in frozen]
-    ema = {k: v.detach().clone() for k, v in policy.state_dict().items() if k in set(tracked)}
+    state = policy.state_dict()
+    ema = {k: state[k].detach().clone() for k in tracked}
     start, before_s = 0, 0.0  # before_s: the wall-clock of the sessions before this one (None: not recorded)
     if resume_from is not None:
         state = load_training_state(resume_from)
