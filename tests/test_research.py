@@ -170,6 +170,9 @@ def test_grid_tables_show_a_training_of_two_recipes_once():
     assert [(r["model"], r["init"], r["recipe"]) for r in numbers["rows"]] == cfg.rows()
     assert all("vs_baseline" in r for r in numbers["rows"] if r["model"] == "acot")
     assert len(numbers["base_effect"]) == 4 and len(numbers["action_errors"]) == 8
+    # Each action-error row names the data its frames came from.
+    assert {e["frames"] for e in numbers["action_errors"]} == {"h"}
+    assert sum(line.startswith("| acot | base | frozen |") and line.endswith("| h |") for line in lines) == 1
     # The recipe's effect pairs ACoT's two trainings of one start (pi0.5's recipes are one training: no row).
     effect = {(e["model"], e["init"]): e for e in numbers["recipe_effect"]}
     assert sorted(effect) == [("acot", "base"), ("acot", "scratch")]
@@ -214,7 +217,7 @@ def test_grid_trains_evaluates_pairs_and_resumes(finished_grid, tmp_path, monkey
     rows = {(r["model"], r["init"]): r for r in result["numbers"]["rows"]}
     assert set(rows) == {("pi05", "scratch"), ("acot", "scratch"), ("pi05", "base"), ("acot", "base")}
     assert "vs_baseline" in rows[("acot", "base")] and "vs_baseline" not in rows[("pi05", "base")]
-    assert "the base's effect" in table and "held-out action errors" in table
+    assert "the base's effect" in table and "### action errors" in table
     assert (Path(cfg.out) / "finetune.md").read_text().endswith(table)
     # A base row's cost counts the base's measured pretraining, read from its budget.json (the quickstart shows it).
     spent = json.loads((Path(cfg.base) / "budget.json").read_text())
@@ -381,3 +384,26 @@ def test_the_lora_grid_pairs_lora_with_the_official_fine_tuning(tmp_path, capsys
     assert row["difference"]["mean"] < -0.4 and row["seeds"]["mean"] < -0.4 and row["seeds"]["p_holm"] is not None
     assert row["samples_per_s"][0] == pytest.approx(40 / (60 * 2)) and row["peak_mib"][0] < row["peak_mib"][1]
     assert "### LoRA's effect" in text and "| pi05 | base |" in text
+
+
+def test_each_action_error_row_averages_one_set_of_frames(tmp_path):
+    """Rows may read their frames from different data (the table names each row's); one row's seeds may not."""
+    root = Path(__file__).resolve().parent.parent
+    records = tmp_path / "records"
+    records.mkdir()
+    for name, fp in [("acot-base-llm_frozen_seed0", "x"), ("acot-base-llm_frozen_seed2", "x"),
+                     ("acot_ear-base-llm_frozen_seed0", "y"), ("acot_ear-base-llm_frozen_seed2", "y")]:  # fmt: skip
+        record = json.loads((root / "results" / "research" / f"{name}.json").read_text())
+        record["action_errors"]["heldout"] = fp
+        (records / f"{name}.json").write_text(json.dumps(record))
+    cfg = GridConfig(out=str(tmp_path), models=("acot", "acot_ear"), inits=("base",), recipes=("official",),
+                     baseline="acot", seeds=(0, 2), base=str(root / "results" / "base"), records=str(records),
+                     heldout_demos=10, resamples=200)  # fmt: skip
+    result = grid(cfg, progress=False)
+    assert {(e["model"], e["frames"]) for e in result["numbers"]["action_errors"]} == {("acot", "x"), ("acot_ear", "y")}
+    assert "| acot_ear | base | frozen |" in result["table"] and "| y |" in result["table"]
+    record = json.loads((records / "acot-base-llm_frozen_seed2.json").read_text())
+    record["action_errors"]["heldout"] = "y"
+    (records / "acot-base-llm_frozen_seed2.json").write_text(json.dumps(record))
+    with pytest.raises(RecordError, match=r"acot/base/official measured action errors on different held-out data"):
+        grid(cfg, progress=False)

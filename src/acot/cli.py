@@ -173,7 +173,7 @@ def collect(
     episodes: int = 25,
     image_size: int = 0,
     workers: int = 2,
-    split: Literal["train", "eval"] = "train",
+    split: Literal["train", "eval", "heldout"] = "train",
 ) -> None:
     """Scripted-expert demonstrations as a LeRobot v3 dataset (resumable). Meta-World default: the quickstart
     subset reach / drawer-close / button-press-topdown (--tasks takes MT10 names); --sim libero: the

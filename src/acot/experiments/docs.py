@@ -167,13 +167,16 @@ def reports(root: Path = ROOT) -> str:
             lines += [
                 "",
                 "Action errors (normalized MSE in each model's own normalization, mean over seeds; head, "
-                "head given the true reference, the EAR's reference):",
+                "head given the true reference, the EAR's reference; frames: the fingerprint of the data they were "
+                "read from):",
                 "",
-                "| model | start | LLM | head | head, true reference | EAR reference |",
-                "|---|---|---|---|---|---|",
+                "| model | start | LLM | head | head, true reference | EAR reference | EAR reference RMS per dim "
+                "| frames |",
+                "|---|---|---|---|---|---|---|---|",
             ]
             for e in errors:
                 cells = [f"{e[k]:.4f}" if k in e else "-" for k in ("head", "head_true_ref", "reference")]
+                cells += [" ".join(f"{x:.3f}" for x in e.get("reference_rms", [])) or "-", e.get("frames", "-")]
                 llm = labels[(e["model"], e["init"], e["recipe"])]
                 lines.append(f"| {e['model']} | {e['init']} | {llm} | " + " | ".join(cells) + " |")
         lines.append("")

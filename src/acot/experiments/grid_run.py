@@ -216,10 +216,15 @@ class GridCells:
                 what = f"action errors on {self.heldout_dir} ({self.cfg.heldout_frames} frames)"
                 ckpt = self.checkpoint(folder, what)
                 self.update(folder, "action_errors", measured_errors(ckpt, self.dir / folder, self.cfg, self.heldout()))
-            fps = {r["action_errors"].get("heldout") for r in self.records.values()}
-            if len(fps) > 1:
-                raise RecordError(f"the records in {self.records_dir} measured action errors on different held-out "
-                                  f"data ({sorted(fps)}); one report needs one")  # fmt: skip
+            # The tables name each row's frames; one row's seeds average one set of frames.
+            rows: dict[tuple, set] = {}
+            for folder, (row, _) in keys.items():
+                rows.setdefault(row, set()).add(self.records[folder]["action_errors"].get("heldout"))
+            for row, fps in rows.items():
+                if len(fps) > 1:
+                    raise RecordError(f"the records in {self.records_dir} of {'/'.join(row)} measured action "
+                                      f"errors on different held-out data ({sorted(map(str, fps))}); one row needs "
+                                      "one")  # fmt: skip
         return {folder: record_result(self.records[folder]) for folder in keys}
 
 

@@ -319,18 +319,20 @@ def grid_tables(cfg: GridConfig, results: dict[tuple[str, str, str], list[dict]]
     text += lora_effect(cfg, results, mats, boot, numbers)
     measured = {row: runs for row, runs in results.items() if all("action_errors" in r for r in runs)}
     if measured:
-        text += ["### held-out action errors (normalized MSE in each model's own normalization, mean over seeds)", "",
-                 "| model | start | LLM | head | head, true reference | EAR reference | EAR reference RMS per dim |",
-                 "|---|---|---|---|---|---|---|"]  # fmt: skip
+        text += ["### action errors (normalized MSE in each model's own normalization, mean over seeds; "
+                 "frames: the fingerprint of the data they were read from)", "",
+                 "| model | start | LLM | head | head, true reference | EAR reference | EAR reference RMS per dim "
+                 "| frames |", "|---|---|---|---|---|---|---|---|"]  # fmt: skip
         for (model, init, recipe), runs in measured.items():
             errs = [r["action_errors"]["errors"] for r in runs]
+            frames = " ".join(sorted({str(r["action_errors"].get("heldout", "-")) for r in runs}))
             keys = [k for k in ("head", "head_true_ref", "reference") if all(k in e for e in errs)]
             mean = {k: float(np.mean([e[k] for e in errs])) for k in keys}
             rms = np.mean([e["reference_rms"] for e in errs], axis=0).tolist() if "reference" in mean else []
             numbers.setdefault("action_errors", []).append({"model": model, "init": init, "recipe": recipe, **mean,
-                                                            "reference_rms": rms})  # fmt: skip
+                                                            "reference_rms": rms, "frames": frames})  # fmt: skip
             cells = [f"{mean[k]:.4f}" if k in mean else "-" for k in ("head", "head_true_ref", "reference")]
-            cells.append(" ".join(f"{x:.3f}" for x in rms) or "-")
+            cells += [" ".join(f"{x:.3f}" for x in rms) or "-", frames]
             if (model, init, recipe) in listed:
                 text.append(f"| {model} | {init} | {llm_label(model, recipe)} | " + " | ".join(cells) + " |")
         text.append("")
