@@ -213,7 +213,9 @@ class GridCells:
                 # Without the held-out data here, a recorded measurement stands (checked for agreement below).
                 if errors.get("frames") == self.cfg.heldout_frames and heldout_fp in (None, errors.get("heldout")):
                     continue
-                what = f"action errors on {self.heldout_dir} ({self.cfg.heldout_frames} frames)"
+                what = f"action errors on {self.heldout_dir} ({self.cfg.heldout_frames} frames)" + (
+                    f"; its own were read on data {errors.get('heldout')} ({errors.get('frames')} frames)"
+                    if errors else "")  # fmt: skip
                 ckpt = self.checkpoint(folder, what)
                 self.update(folder, "action_errors", measured_errors(ckpt, self.dir / folder, self.cfg, self.heldout()))
             # The tables name each row's frames; one row's seeds average one set of frames.
