@@ -14,17 +14,20 @@ import acot.cli as cli
 ROOT = Path(__file__).resolve().parent.parent
 PAGES = ["README.md", *sorted(p.relative_to(ROOT).as_posix() for p in (ROOT / "docs").glob("*.md")),
          "results/research/README.md", "benchmarks/README.md", "tests/README.md"]  # fmt: skip
-R = "--records results/research --reports results/research/reports"
 
 
 def command_lines(text: str) -> list[str]:
-    """The `acot ...` command lines of TEXT's fenced bash blocks, continuation lines joined, comments dropped."""
+    """The `acot ...` command lines of TEXT's fenced bash blocks, continuation lines joined, comments dropped, and
+    the block's own variables (`R="..."`) filled in."""
     lines = []
     for block in re.findall(r"```(?:bash|sh|console)?\n(.*?)```", text, flags=re.S):
+        variables = {}
         for line in block.replace("\\\n", " ").splitlines():
             line = re.sub(r"\s+#.*$", "", line.strip().removeprefix("$ "))
-            if re.match(r"(\.venv/bin/)?acot ", line):
-                lines.append(line)
+            if assignment := re.fullmatch(r'([A-Z_]+)="([^"]*)"', line):
+                variables[assignment[1]] = assignment[2]
+            elif re.match(r"(\.venv/bin/)?acot ", line):
+                lines.append(re.sub(r"\$([A-Z_]+)", lambda m, known=variables: known.get(m[1], m[0]), line))
     return lines
 
 
@@ -53,7 +56,7 @@ def test_a_documented_command_parses(page, line, monkeypatch):
     import tyro
 
     monkeypatch.setattr(cli.tyro, "cli", _parse_only(tyro.cli))
-    argv = shlex.split(line.replace("$R", R))[1:]
+    argv = shlex.split(line)[1:]
     argv = argv[: argv.index("|")] if "|" in argv else argv
     with pytest.raises(Parsed):
         cli.main(argv)

@@ -15,7 +15,7 @@ import numpy as np
 
 from acot.eval.stats import holm, mean_interval, p_text, paired_over_seeds
 from acot.experiments.records import RecordError, read_record, record_path
-from acot.experiments.tables import llm_label
+from acot.experiments.tables import llm_label, rms_text
 
 ROOT = Path(__file__).resolve().parents[3]
 RECORDS = Path("results/research")
@@ -176,7 +176,7 @@ def reports(root: Path = ROOT) -> str:
             ]
             for e in errors:
                 cells = [f"{e[k]:.4f}" if k in e else "-" for k in ("head", "head_true_ref", "reference")]
-                cells += [" ".join(f"{x:.3f}" for x in e.get("reference_rms", [])) or "-", e.get("frames", "-")]
+                cells += [rms_text(e.get("reference_rms", [])), e.get("frames", "-")]
                 llm = labels[(e["model"], e["init"], e["recipe"])]
                 lines.append(f"| {e['model']} | {e['init']} | {llm} | " + " | ".join(cells) + " |")
         lines.append("")

@@ -171,6 +171,11 @@ def pct(x: float) -> str:
     return f"{100 * x:.1f}"
 
 
+def rms_text(rms: list[float]) -> str:
+    """The EAR reference's RMS per action dim as the tables print it, "-" where there is none."""
+    return " ".join(f"{x:.3f}" for x in rms) or "-"
+
+
 def llm_label(model: str, recipe: str) -> str:
     return "LoRA" if recipe == "lora" else "frozen" if frozen_llm(model, recipe) else "trained"
 
@@ -332,7 +337,7 @@ def grid_tables(cfg: GridConfig, results: dict[tuple[str, str, str], list[dict]]
             numbers.setdefault("action_errors", []).append({"model": model, "init": init, "recipe": recipe, **mean,
                                                             "reference_rms": rms, "frames": frames})  # fmt: skip
             cells = [f"{mean[k]:.4f}" if k in mean else "-" for k in ("head", "head_true_ref", "reference")]
-            cells += [" ".join(f"{x:.3f}" for x in rms) or "-", frames]
+            cells += [rms_text(rms), frames]
             if (model, init, recipe) in listed:
                 text.append(f"| {model} | {init} | {llm_label(model, recipe)} | " + " | ".join(cells) + " |")
         text.append("")
