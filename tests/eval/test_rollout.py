@@ -130,3 +130,33 @@ def test_repack_renames_the_simulator_keys_the_policy_reads(tmp_path):
     plain = dataclasses.replace(bad, repack={})
     with pytest.raises(ValueError, match=r"the policy reads \['image', 'state'\], which the metaworld frames do not"):
         evaluate(Renamed(), plain, None, progress=False)
+
+
+def test_an_evaluation_sees_the_images_of_an_eagerly_rendered_one(monkeypatch):
+    """Evaluation envs render lazily (sim.frames); a policy that acts on the pixels runs the same episodes, frame
+    by frame, as with every frame rendered."""
+    from acot.eval import rollout
+
+    class Pixels:
+        metadata = {"reference_shift": 2}
+
+        def __init__(self):
+            self.seen = []
+
+        def infer(self, frame):
+            assert type(frame) is dict  # a policy gets plain dicts, lazy frames or not
+            means = [float(frame[k].mean()) for k in sorted(frame) if k.startswith("observation.images.")]
+            self.seen.append([frame[k].tobytes() for k in sorted(frame) if k.startswith("observation.images.")])
+            action = np.array([np.sin(means[0]), np.cos(means[1]), np.sin(means[0] + means[1]), 0.0], np.float32)
+            return {"actions": np.repeat(action[None], 5, 0)}
+
+    cfg = EvalConfig(tasks=("reach-v3",), episodes=2, max_steps=23, videos=0, image_size=32)
+    lazy_policy = Pixels()
+    lazy = evaluate(lazy_policy, cfg, None, progress=False)
+    real = rollout.make_env
+    monkeypatch.setattr(rollout, "make_env", lambda cfg, task: real(cfg, task, lazy_images=False))
+    eager_policy = Pixels()
+    eager = evaluate(eager_policy, cfg, None, progress=False)
+    assert len(lazy_policy.seen) == 2 * 5 and lazy_policy.seen == eager_policy.seen
+    ends = [[(e["success"], e["length"], e["jumps"]) for e in out["episodes"]] for out in (lazy, eager)]
+    assert ends[0] == ends[1]

@@ -177,3 +177,40 @@ def test_an_env_left_open_exits_without_egl_tracebacks():
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "done"
     assert "Exception ignored" not in out.stderr and "EGLError" not in out.stderr, out.stderr
+
+
+def test_lazy_frames_hold_the_eager_images_and_render_only_what_is_read():
+    """An evaluation's frames render on first read: the images equal an eagerly rendered twin's at the same step,
+    only the read ones are rendered, and a read after the env has stepped on is an error."""
+    from acot.sim.frames import LazyFrame
+
+    eager = mw.MetaWorldEnv("pick-place-v3", "eval", image_size=SIZE)
+    lazy = mw.MetaWorldEnv("pick-place-v3", "eval", image_size=SIZE, lazy_images=True)
+    renders = []
+    real_render = lazy.render
+    lazy.render = lambda camera: renders.append(camera) or real_render(camera)
+    actions = np.random.default_rng(0).uniform(-1, 1, size=(12, 4))
+    try:
+        for episode in (3, 4):
+            a, b = eager.reset(episode), lazy.reset(episode)
+            for t in range(len(actions) + 1):
+                assert isinstance(b, LazyFrame) and list(b) == list(a)
+                if t % 5 == 0:  # the steps a rollout with replan 5 reads
+                    for key in a:
+                        np.testing.assert_array_equal(np.asarray(b[key]), np.asarray(a[key]), err_msg=f"{key} {t}")
+                if t < len(actions):
+                    (a, _), (b, _) = eager.step(actions[t]), lazy.step(actions[t])
+        assert len(renders) == 2 * 2 * 3  # episodes x cameras x steps read
+        stale = lazy.reset(0)
+        renamed = stale.renamed({"observation.images.corner2": "image"})
+        assert list(renamed)[0] == "image" and "observation.images.corner2" not in renamed
+        lazy.step(actions[0])
+        with pytest.raises(RuntimeError, match=r"'image' read after the simulator moved on"):
+            renamed["image"]
+        assert stale["prompt"] == lazy.prompt and stale["observation.state"].shape == (4,)  # the rest stays readable
+        lazy.perturbation = eager.perturbation = Perturbation.parse("noise:2", 0)
+        a, b = eager.reset(1), lazy.reset(1)  # image noise draws per rendered frame: rendered eagerly
+        assert type(b) is dict and all(np.array_equal(np.asarray(a[k]), np.asarray(b[k])) for k in a)
+    finally:
+        eager.close()
+        lazy.close()

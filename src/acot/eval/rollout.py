@@ -22,6 +22,7 @@ from acot.eval.stats import summarize
 from acot.models.rtc import RTC_REFERENCES, RTCConfig
 from acot.policy import Policy
 from acot.sim import registry
+from acot.sim.frames import ReadsFrames, renamed
 from acot.sim.perturb import Perturbation
 
 
@@ -96,9 +97,11 @@ class EvalConfig:
         return Perturbation.parse(self.perturb, self.seed) if self.perturb else None
 
 
-def make_env(cfg: EvalConfig, task: str):
+def make_env(cfg: EvalConfig, task: str, lazy_images: bool = True):
+    """The episodes' simulator. lazy_images: its frames render their images when first read (sim.frames), so
+    only the steps that request a chunk render; the images are the ones an eager frame holds at that step."""
     return registry.make_env(cfg.sim, task, "eval", cfg.cameras, cfg.image_size, cfg.perturbation(),
-                             protocol=cfg.protocol, max_steps=cfg.max_steps)  # fmt: skip
+                             protocol=cfg.protocol, max_steps=cfg.max_steps, lazy_images=lazy_images)  # fmt: skip
 
 
 def run_episode(env, policy: Policy, episode: int, cfg: EvalConfig, record: bool) -> dict:
@@ -107,7 +110,7 @@ def run_episode(env, policy: Policy, episode: int, cfg: EvalConfig, record: bool
     result's "jumps" are the action-jump sums, "held" the steps the robot held still."""
     if hasattr(policy, "reset"):
         policy.reset(cfg.seed * 100_003 + episode)
-    broker = make_broker(policy, cfg.replan, cfg.execution, cfg.delay)
+    broker = make_broker(ReadsFrames(policy), cfg.replan, cfg.execution, cfg.delay)
     frame = env.reset(episode)
     missing = sorted(set(cfg.repack) - set(frame))
     if missing:
@@ -130,7 +133,7 @@ def run_episode(env, policy: Policy, episode: int, cfg: EvalConfig, record: bool
 
     while env.elapsed < limit and not success:
         start = time.perf_counter()
-        action, reply = broker.act({cfg.repack.get(k, k): v for k, v in frame.items()} if cfg.repack else frame)
+        action, reply = broker.act(renamed(frame, cfg.repack) if cfg.repack else frame)
         if reply is not None:
             latency.append((time.perf_counter() - start) * 1000)
             check_chunk(reply, cfg.replan, cfg.delay, cfg.execution)

@@ -13,11 +13,13 @@ software rendering (measured in ENVIRONMENT.md) and the images keep everything t
 from __future__ import annotations
 
 import atexit
+import functools
 import weakref
 
 import mujoco
 import numpy as np
 
+from acot.sim.frames import LazyFrame
 from acot.sim.perturb import (
     Perturbation,
     SceneState,
@@ -139,7 +141,10 @@ class MetaWorldEnv:
         perturbation: Perturbation | None = None,
         render: bool = True,
         max_steps: int | None = None,
+        lazy_images: bool = False,
     ):
+        """lazy_images: frames render their images when first read (sim.frames.LazyFrame), except under the image
+        noise perturbation, whose noise stream is drawn per rendered frame."""
         from metaworld.env_dict import ALL_V3_ENVIRONMENTS
 
         if task not in ALL_V3_ENVIRONMENTS:
@@ -147,6 +152,7 @@ class MetaWorldEnv:
         if split not in SPLIT_SEEDS:
             raise ValueError(f"split {split!r}: choose one of {', '.join(SPLIT_SEEDS)}")
         self.task, self.cameras, self.size, self.render_images = task, tuple(cameras), image_size, render
+        self.lazy_images, self._stamp = lazy_images, 0
         self.perturbation = perturbation
         self.env = ALL_V3_ENVIRONMENTS[task]()
         self.configs = _configs(task, SPLIT_SEEDS[split])
@@ -207,6 +213,7 @@ class MetaWorldEnv:
             self.prompt = reword(self.prompt, instructions(self.task)[1:], p.level, rng)
         self._noise_rng = rng if p and p.dim == "noise" else None
         self._obs, _ = self.env.reset()
+        self._stamp += 1
         return self.frame()
 
     def step(self, action: np.ndarray) -> tuple[dict, bool]:
@@ -215,6 +222,7 @@ class MetaWorldEnv:
         if action.shape != (4,) or not np.isfinite(action).all():
             raise ValueError(f"Meta-World actions are 4 finite numbers, got {action}")
         self._obs, _, _, _, info = self.env.step(np.clip(action, -1, 1).astype(np.float32))
+        self._stamp += 1
         return self.frame(), bool(info["success"])
 
     @staticmethod
@@ -245,13 +253,14 @@ class MetaWorldEnv:
             image = image_noise(image, self.perturbation.level, self._noise_rng)
         return np.ascontiguousarray(image)
 
-    def frame(self) -> dict:
-        out = {}
-        if self.render_images:
-            out = {camera_key(c): self.render(c) for c in self.cameras}
-        out["observation.state"] = self._obs[:4].astype(np.float32)
-        out["prompt"] = self.prompt
-        return out
+    def frame(self) -> dict | LazyFrame:
+        values = {"observation.state": self._obs[:4].astype(np.float32), "prompt": self.prompt}
+        if not self.render_images:
+            return values
+        if self.lazy_images and self._noise_rng is None:
+            images = {camera_key(c): functools.partial(self.render, c) for c in self.cameras}
+            return LazyFrame(values, images, lambda: self._stamp)
+        return {**{camera_key(c): self.render(c) for c in self.cameras}, **values}
 
     def close(self) -> None:
         if self.renderer is not None:

@@ -107,9 +107,10 @@ def protocol_record(sim: str, protocol: str, tasks: tuple[str, ...], max_steps: 
 
 def make_env(sim: str, task: str, split: str, cameras: tuple[str, ...], image_size: int,
              perturbation: Perturbation | None = None, render: bool = True, protocol: str = "",
-             max_steps: int = 0):  # fmt: skip
+             max_steps: int = 0, lazy_images: bool = False):  # fmt: skip
     """PROTOCOL and MAX_STEPS (an override of its step limit) apply to LIBERO; Meta-World has one protocol and its
-    rollout caps episodes itself."""
+    rollout caps episodes itself. LAZY_IMAGES: Meta-World frames render their images when first read
+    (sim.frames); LIBERO's images come from its simulator's own step, rendered there."""
     if sim == "libero":
         from acot.sim.libero import LiberoEnv
 
@@ -117,4 +118,4 @@ def make_env(sim: str, task: str, split: str, cameras: tuple[str, ...], image_si
     defaults(sim)
     from acot.sim.metaworld import MetaWorldEnv
 
-    return MetaWorldEnv(task, split, cameras, image_size, perturbation, render)
+    return MetaWorldEnv(task, split, cameras, image_size, perturbation, render, lazy_images=lazy_images)
