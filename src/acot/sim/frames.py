@@ -17,11 +17,13 @@ import numpy as np
 class LazyFrame(Mapping):
     """values: the frame's entries that are already there (state, prompt); images: key -> a function rendering
     that image from the simulator's current state; stamp: the simulator's step counter (changes on every step and
-    reset), read when the frame is made and again on each render. Keys iterate images first, as an eager frame's."""
+    reset), read again on each render; made_at: its value at the frame's step (None: read now). Keys iterate images
+    first, as an eager frame's."""
 
-    def __init__(self, values: dict, images: dict[str, Callable[[], np.ndarray]], stamp: Callable[[], int]):
+    def __init__(self, values: dict, images: dict[str, Callable[[], np.ndarray]], stamp: Callable[[], int],
+                 made_at: int | None = None):  # fmt: skip
         self._values, self._images, self._stamp = dict(values), dict(images), stamp
-        self._made_at = stamp()
+        self._made_at = stamp() if made_at is None else made_at
         self._keys = list(images) + [k for k in values if k not in images]
 
     def __getitem__(self, key: str):
@@ -44,12 +46,7 @@ class LazyFrame(Mapping):
 
     def renamed(self, names: Mapping[str, str]) -> LazyFrame:
         """The same frame with keys renamed (old -> new; others kept), still rendering on first read."""
-        out = LazyFrame.__new__(LazyFrame)
-        out._values = {names.get(k, k): v for k, v in self._values.items()}
-        out._images = {names.get(k, k): v for k, v in self._images.items()}
-        out._stamp, out._made_at = self._stamp, self._made_at
-        out._keys = [names.get(k, k) for k in self._keys]
-        return out
+        return LazyFrame(renamed(self._values, names), renamed(self._images, names), self._stamp, self._made_at)
 
 
 def renamed(frame: Mapping, names: Mapping[str, str]) -> Mapping:
