@@ -373,17 +373,31 @@ def test_the_lora_grid_pairs_lora_with_the_official_fine_tuning(tmp_path, capsys
     rng = np.random.default_rng(0)
     configs = [("reach-v3", e) for e in range(20)]
 
-    def runs(p: float) -> list[dict]:
-        return [{"outcomes": {c: bool(rng.random() < p) for c in configs}, "timing": {"train_s": 60.0 * (1 + s)}}
+    def runs(p: float, seconds: float) -> list[dict]:
+        return [{"outcomes": {c: bool(rng.random() < p) for c in configs}, "timing": {"train_s": seconds * (1 + s)}}
                 for s in range(3)]  # fmt: skip
 
     cfg = dataclasses.replace(GRIDS["lora"], models=("pi05",), tasks=("reach-v3",), resamples=100,
                               budget=dataclasses.replace(GRIDS["lora"].budget, steps=10, batch_size=4))  # fmt: skip
-    text, numbers = grid_tables(cfg, {("pi05", "base", "official"): runs(0.9), ("pi05", "base", "lora"): runs(0.2)})
+    rows = {("pi05", "base", "official"): runs(0.9, 60.0), ("pi05", "base", "lora"): runs(0.2, 30.0)}
+    text, numbers = grid_tables(cfg, rows)
     (row,) = numbers["lora_effect"]
     assert row["difference"]["mean"] < -0.4 and row["seeds"]["mean"] < -0.4 and row["seeds"]["p_holm"] is not None
-    assert row["samples_per_s"][0] == pytest.approx(40 / (60 * 2)) and row["peak_mib"][0] < row["peak_mib"][1]
+    assert row["samples_per_s"] == pytest.approx([40 / (30 * 2), 40 / (60 * 2)])
+    assert row["peak_mib"][0] < row["peak_mib"][1]
     assert "### LoRA's effect" in text and "| pi05 | base |" in text
+    # The research page's block shows the same row at the seed level, from the report's numbers.
+    from acot.experiments import docs
+
+    (tmp_path / docs.REPORTS).mkdir(parents=True)
+    (tmp_path / docs.REPORTS / "lora.json").write_text(json.dumps(numbers, default=float))
+    block = docs.reports(tmp_path).splitlines()
+    table = block[next(i for i, x in enumerate(block) if x.startswith("LoRA minus the official")) :]
+    (line,) = [x for x in table if x.startswith("| pi05 | base | ")]
+    cells = [c.strip() for c in line.split("|")[1:-1]]
+    assert cells[2].startswith(f"{100 * row['seeds']['mean']:+.1f} [") and cells[4] == f"{row['seeds']['p_holm']:.2g}"
+    assert cells[7] == f"{row['samples_per_s'][0]:.1f} / {row['samples_per_s'][1]:.1f}"
+    assert cells[8] == f"{row['peak_mib'][0]:.0f} / {row['peak_mib'][1]:.0f}"
 
 
 def test_each_action_error_row_averages_one_set_of_frames(tmp_path):

@@ -111,6 +111,28 @@ def _llm(row: dict) -> str:
     return llm_label(row["model"], row["recipe"])
 
 
+def _lora_lines(rows: list[dict]) -> list[str]:
+    """A report's LoRA-minus-official rows (tables.lora_effect's numbers) at the seed level, the pooled difference,
+    McNemar's p and the cost columns beside them; no rows: no lines."""
+    if not rows:
+        return []
+    lines = ["", "LoRA minus the official recipe's fine-tuning (samples/s: the budget's samples over each row's "
+             "measured training wall-clock, mean over seeds; peak: the estimated training-step memory):", "",
+             "| model | start | LoRA - official over seeds [95% CI] | p | Holm p | pooled [95% CI] | McNemar p "
+             "| samples/s, LoRA / official | est. peak MiB, LoRA / official |",
+             "|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
+    for r in rows:
+        s, pooled = r["seeds"], r["difference"]
+        interval = f" [{100 * s['ci95'][0]:+.1f}, {100 * s['ci95'][1]:+.1f}]" if s.get("p") is not None else ""
+        lo, hi = pooled["ci95"]
+        (rate_a, rate_b), (peak_a, peak_b) = r["samples_per_s"], r["peak_mib"]
+        cells = [r["model"], r["init"], f"{100 * s['mean']:+.1f}{interval}", p_text(s.get("p")),
+                 p_text(s.get("p_holm")), f"{100 * pooled['mean']:+.1f} [{100 * lo:+.1f}, {100 * hi:+.1f}]",
+                 p_text(r["mcnemar"]["p"]), f"{rate_a:.1f} / {rate_b:.1f}", f"{peak_a:.0f} / {peak_b:.0f}"]  # fmt: skip
+        lines.append("| " + " | ".join(cells) + " |")
+    return lines
+
+
 def reports(root: Path = ROOT) -> str:
     """Every committed grid report (results/research/reports/NAME.json, rebuilt from the records by the commands
     on the research page), one table each at the seed level: each row's success (mean over seeds, Student-t 95%
@@ -161,6 +183,7 @@ def reports(root: Path = ROOT) -> str:
                 lo, hi = pooled["ci95"]
                 cells += [f"{100 * pooled['mean']:+.1f} [{100 * lo:+.1f}, {100 * hi:+.1f}]", p_text(r["mcnemar"]["p"])]
             lines.append("| " + " | ".join(cells) + " |")
+        lines += _lora_lines(numbers.get("lora_effect", []))
         errors = numbers.get("action_errors", [])
         labels = {(r["model"], r["init"], r["recipe"]): _llm(r) for r in numbers["rows"]}
         if errors:
