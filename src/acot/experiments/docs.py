@@ -116,8 +116,8 @@ def _lora_lines(rows: list[dict]) -> list[str]:
     McNemar's p and the cost columns beside them; no rows: no lines."""
     if not rows:
         return []
-    lines = ["", "LoRA minus the official recipe's fine-tuning (samples/s: the budget's samples over each row's "
-             "measured training wall-clock, mean over seeds; peak: the estimated training-step memory):", "",
+    lines = ["", "LoRA minus the official recipe's fine-tuning (samples/s: the budget's samples over the row's "
+             "training wall-clock, its seeds' mean; peak: the estimated memory of its training step):", "",
              "| model | start | LoRA - official over seeds [95% CI] | p | Holm p | pooled [95% CI] | McNemar p "
              "| samples/s, LoRA / official | est. peak MiB, LoRA / official |",
              "|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
