@@ -113,7 +113,8 @@ def test_one_report_holds_one_dataset_and_one_base():
 
 def test_every_committed_record_resolves_to_its_cell_and_model():
     """Each record under results/research/ is rebuilt from its key: the grid cell of (model, start, recipe, seed)
-    has the record's folder name and key, and the model it trains carries the key's freezing and noise scale."""
+    has the record's folder name and key, and the model it trains carries the key's freezing (or LoRA) and noise
+    scale."""
     from pathlib import Path
 
     from acot.experiments.grid import GridConfig, cell_key, frozen_llm, grid_cell
@@ -123,13 +124,21 @@ def test_every_committed_record_resolves_to_its_cell_and_model():
     for path in records:
         record = json.loads(path.read_text())
         key = record["key"]
-        recipe = "official" if frozen_llm(key["model"], "official") == key["freeze_llm"] else "trainable"
+        if key.get("lora"):
+            recipe = "lora"
+        else:
+            recipe = "official" if frozen_llm(key["model"], "official") == key["freeze_llm"] else "trainable"
         cfg = GridConfig(ref_noise_std=tuple(key["ref_noise_std"]))
         cell = grid_cell(cfg, key["model"], key["init"], recipe, key["seed"], base="results/base")
         assert cell.folder == record["cell"] == path.stem
         assert cell_key(cfg, cell, key["init"], key["data"], key["base"]) == key, path.name
         model = cell.model_config()
-        assert model.freeze_llm == key["freeze_llm"]
+        if recipe == "lora":  # openpi's variants on the key's stacks; the LLM as the official recipe has it
+            assert key["freeze_llm"] is None and key["lora"] == "llm,experts", path.name
+            assert (model.lora_llm.rank, model.lora_experts.rank) == (16, 32)
+            assert model.freeze_llm == frozen_llm(key["model"], "official")
+        else:
+            assert model.freeze_llm == key["freeze_llm"]
         if key["ref_noise_std"]:
             assert model.head_reference.noise_std == tuple(key["ref_noise_std"])
         assert (model.reference.horizon, model.reference.shift) == (15, 2)  # no record overrides the reference
