@@ -15,7 +15,7 @@ import numpy as np
 
 from acot.eval.stats import holm, mean_interval, p_text, paired_over_seeds
 from acot.experiments.records import RecordError, read_record, record_path
-from acot.experiments.tables import llm_label, rms_text
+from acot.experiments.tables import llm_label, pct_interval, rms_text
 
 ROOT = Path(__file__).resolve().parents[3]
 RECORDS = Path("results/research")
@@ -111,6 +111,11 @@ def _llm(row: dict) -> str:
     return llm_label(row["model"], row["recipe"])
 
 
+def _seed_difference(s: dict) -> str:
+    """A paired-over-seeds difference in percent with its interval; the mean alone where one seed gives no test."""
+    return pct_interval(s, signed=True) if s.get("p") is not None else f"{100 * s['mean']:+.1f}"
+
+
 def _lora_lines(rows: list[dict]) -> list[str]:
     """A report's LoRA-minus-official rows (tables.lora_effect's numbers) at the seed level, the pooled difference,
     McNemar's p and the cost columns beside them; no rows: no lines."""
@@ -122,13 +127,11 @@ def _lora_lines(rows: list[dict]) -> list[str]:
              "| samples/s, LoRA / official | est. peak MiB, LoRA / official |",
              "|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
     for r in rows:
-        s, pooled = r["seeds"], r["difference"]
-        interval = f" [{100 * s['ci95'][0]:+.1f}, {100 * s['ci95'][1]:+.1f}]" if s.get("p") is not None else ""
-        lo, hi = pooled["ci95"]
+        s = r["seeds"]
         (rate_a, rate_b), (peak_a, peak_b) = r["samples_per_s"], r["peak_mib"]
-        cells = [r["model"], r["init"], f"{100 * s['mean']:+.1f}{interval}", p_text(s.get("p")),
-                 p_text(s.get("p_holm")), f"{100 * pooled['mean']:+.1f} [{100 * lo:+.1f}, {100 * hi:+.1f}]",
-                 p_text(r["mcnemar"]["p"]), f"{rate_a:.1f} / {rate_b:.1f}", f"{peak_a:.0f} / {peak_b:.0f}"]  # fmt: skip
+        cells = [r["model"], r["init"], _seed_difference(s), p_text(s.get("p")), p_text(s.get("p_holm")),
+                 pct_interval(r["difference"], signed=True), p_text(r["mcnemar"]["p"]), f"{rate_a:.1f} / {rate_b:.1f}",
+                 f"{peak_a:.0f} / {peak_b:.0f}"]  # fmt: skip
         lines.append("| " + " | ".join(cells) + " |")
     return lines
 
@@ -174,14 +177,12 @@ def reports(root: Path = ROOT) -> str:
             if s is None:
                 cells += ["-", "-", "-"]
             else:
-                interval = f" [{100 * s['ci95'][0]:+.1f}, {100 * s['ci95'][1]:+.1f}]" if s.get("p") is not None else ""
-                cells += [f"{100 * s['mean']:+.1f}{interval}", p_text(s.get("p")), p_text(s.get("p_holm"))]
+                cells += [_seed_difference(s), p_text(s.get("p")), p_text(s.get("p_holm"))]
             pooled = r.get("vs_baseline")
             if pooled is None:
                 cells += ["-", "-"]
             else:
-                lo, hi = pooled["ci95"]
-                cells += [f"{100 * pooled['mean']:+.1f} [{100 * lo:+.1f}, {100 * hi:+.1f}]", p_text(r["mcnemar"]["p"])]
+                cells += [pct_interval(pooled, signed=True), p_text(r["mcnemar"]["p"])]
             lines.append("| " + " | ".join(cells) + " |")
         lines += _lora_lines(numbers.get("lora_effect", []))
         errors = numbers.get("action_errors", [])
