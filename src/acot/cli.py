@@ -432,11 +432,12 @@ def pretrain(args: list[str]) -> None:
 
 
 def grid(args: list[str]) -> None:
-    """acot grid {finetune,reference,robustness} [--overrides]: fine-tuning comparisons on the quickstart data,
+    """acot grid {finetune,reference,robustness,lora} [--overrides]: fine-tuning comparisons on the quickstart data,
     models x {scratch, base} x {official recipe, all trainable} x seeds, evaluated on the same episode
     configurations (50 per task); success with bootstrap intervals and paired differences against the baseline;
     `reference` compares the head reference options with held-out action errors; `robustness` adds the
-    seven-dimension table for the best baseline and the best ACoT. Resumable cell by cell; --plan lists them.
+    seven-dimension table for the best baseline and the best ACoT; `lora` pairs LoRA on the LLM and experts with
+    the official recipe's fine-tuning from the base (--base). Resumable cell by cell; --plan lists them.
     `acot grid delay [--out OUT --records DIR --no-train ...]`: the same scratch cells (pi05, acot; official recipe)
     rolled out with inference taking d control steps (--delays 0 2 4) under sync, naive and rtc execution (rtc per
     EAR reference option); success paired against sync at the same d, and the action jump at chunk switches."""
