@@ -89,11 +89,30 @@ def test_the_report_pairs_each_condition_with_sync_at_its_delay(tmp_path):
     assert naive["vs"]["pooled"]["mean"] == pytest.approx(-7 / 24)
     assert rows[("pi05", "sync_d2")]["vs"]["against"] == "sync d=0" and "vs" not in rows[("pi05", "sync_d0")]
     assert rows[("acot", "rtc_ear_and_head_d0")]["vs"]["against"] == "sync d=0"
-    # Holm over every paired comparison of the table (all but the two sync d=0 rows).
-    ps = [r["vs"]["seeds"]["p"] if "vs" in r else None for r in numbers["rows"]]
-    assert sum(p is not None for p in ps) == 10
-    assert [r["vs"]["seeds"]["p_holm"] for r in numbers["rows"] if "vs" in r] == [p for p in holm(ps) if p is not None]
-    assert any(0 < p < h < 1 for p, h in zip(ps, holm(ps), strict=True) if p is not None)  # the adjustment shows
+    # The second table: rtc against naive at d > 0 (pi05 once, acot per reference) and head_only against
+    # ear_and_head at each d, in success and in each seed's jump at switches.
+    pairs = {(c["model"], c["condition"], c["against_condition"]): c for c in numbers["comparisons"]}
+    assert sorted(pairs) == [("acot", "rtc_ear_and_head_d2", "naive_d2"),
+                             ("acot", "rtc_head_only_d0", "rtc_ear_and_head_d0"),
+                             ("acot", "rtc_head_only_d2", "naive_d2"),
+                             ("acot", "rtc_head_only_d2", "rtc_ear_and_head_d2"),
+                             ("pi05", "rtc_d2", "naive_d2")]  # fmt: skip
+    rtc = pairs[("pi05", "rtc_d2", "naive_d2")]
+    assert rtc["success"]["seeds"]["per_seed"] == [0.25, 0.25, 0.375]
+    assert rtc["success"]["seeds"]["p"] == paired_over_seeds([0.5, 0.5, 0.625], [0.25] * 3)["p"]
+    assert rtc["success"]["pooled"]["mcnemar"]["a_only"] == 7 and rtc["success"]["pooled"]["mcnemar"]["b_only"] == 0
+    assert rtc["switch_jump"]["seeds"]["per_seed"] == pytest.approx([-0.6] * 3)
+    assert pairs[("acot", "rtc_head_only_d2", "rtc_ear_and_head_d2")]["success"]["seeds"]["mean"] == 0
+    line = next(x for x in table.splitlines() if x.startswith("| pi05 | 2 | rtc | naive |"))
+    assert line.startswith("| pi05 | 2 | rtc | naive | +29.2 [") and "| -0.600 [-0.600, -0.600] | 0 |" in line
+    # Holm over every seed-level p of both tables: the rows against sync (all but the two sync d=0 rows), then
+    # each comparison's success and jump.
+    tests = [r["vs"]["seeds"] for r in numbers["rows"] if "vs" in r]
+    tests += [c[k]["seeds"] for c in numbers["comparisons"] for k in ("success", "switch_jump")]
+    assert len(tests) == 10 + 2 * 5
+    ps = [t["p"] for t in tests]
+    assert [t["p_holm"] for t in tests] == holm(ps)
+    assert any(0 < p < h < 1 for p, h in zip(ps, holm(ps), strict=True))  # the adjustment shows
     # The jumps pool the seeds' sums: switch over within.
     assert naive["jumps"]["switch"] == pytest.approx(0.9) and naive["jumps"]["ratio"] == pytest.approx(4.5)
     assert rows[("pi05", "sync_d2")]["held_per_episode"] == 4 / 8

@@ -262,11 +262,13 @@ def _fmt(x: float | None, scale: float = 100, sign: bool = False, digits: int = 
 
 
 def delay_tables(cfg: DelayConfig, records: dict[str, dict]) -> tuple[str, dict]:
-    """The records of every cell -> (markdown table, numbers). A row is a model x condition with all its seeds
+    """The records of every cell -> (markdown tables, numbers). A row is a model x condition with all its seeds
     recorded; its success is compared with sync at the same delay (sync rows: with sync at delay 0), paired over
-    seeds (t over seeds, Holm across the table) and pooled (two-way bootstrap, McNemar); the jumps pool every
-    seed's episodes."""
-    rows, missing = [], []
+    seeds (t over seeds) and pooled (two-way bootstrap, McNemar); the jumps pool every seed's episodes. A second
+    table pairs the rows RTC is judged by: rtc against naive at the same delay (success and the jump at chunk
+    switches, each seed's own), and with an EAR the head_only reference against ear_and_head. Holm adjusts every
+    seed-level p of both tables as one family."""
+    rows, missing, comparisons = [], [], []
     for model in cfg.models:
         runs = {}
         for condition in conditions(cfg, model):
@@ -279,10 +281,11 @@ def delay_tables(cfg: DelayConfig, records: dict[str, dict]) -> tuple[str, dict]
         for condition, per_seed in runs.items():
             base = Condition("sync", condition.delay if condition.execution != "sync" else 0)
             rows.append(_row(model, condition, per_seed, runs.get(base) if base != condition else None, base, cfg))
-    adjusted = holm([r["vs"]["seeds"]["p"] if r.get("vs") else None for r in rows])
-    for row, p in zip(rows, adjusted, strict=True):
-        if row.get("vs"):
-            row["vs"]["seeds"]["p_holm"] = p
+        comparisons += _comparisons(model, runs, cfg)
+    family = [r["vs"]["seeds"] for r in rows if r.get("vs")]
+    family += [c[k]["seeds"] for c in comparisons for k in ("success", "switch_jump")]
+    for test, p in zip(family, holm([t["p"] for t in family]), strict=True):
+        test["p_holm"] = p
     head = ("| model | d | execution | success [95% CI] | vs | paired over seeds [95% CI] | p | Holm p | pooled "
             "[95% CI] | McNemar p | jump at switch | jump within | ratio | held steps |")  # fmt: skip
     lines = [head, "|" + "---|" * 14]
@@ -290,30 +293,36 @@ def delay_tables(cfg: DelayConfig, records: dict[str, dict]) -> tuple[str, dict]
         m, lo, hi = r["success"]["mean"], *r["success"]["ci95"]
         cells = [r["model"], str(r["delay"]), r["label"], f"{_fmt(m)} [{_fmt(lo)}, {_fmt(hi)}]"]
         vs = r.get("vs")
-        if vs is None:
-            cells += ["-"] * 6
-        else:
-            s, p = vs["seeds"], vs["pooled"]
-            cells += [
-                vs["against"],
-                _interval(s),
-                p_text(s["p"]),
-                p_text(s["p_holm"]),
-                _interval(p),
-                p_text(p["mcnemar"]["p"]),
-            ]
+        cells += ["-"] * 6 if vs is None else [vs["against"], *_tested(vs)]
         j = r["jumps"]
         cells += [_fmt(j["switch"], 1, digits=3), _fmt(j["within"], 1, digits=3), _fmt(j["ratio"], 1, digits=2),
                   f"{r['held_per_episode']:.1f}"]  # fmt: skip
         lines.append("| " + " | ".join(cells) + " |")
+    if comparisons:
+        lines += ["", "| model | d | execution | vs | success: paired over seeds [95% CI] | p | Holm p | pooled [95% "
+                  "CI] | McNemar p | jump at switch: paired over seeds [95% CI] | p | Holm p |",
+                  "|" + "---|" * 12]  # fmt: skip
+        for c in comparisons:
+            j = c["switch_jump"]["seeds"]
+            cells = [c["model"], str(c["delay"]), c["label"], c["against"], *_tested(c["success"]),
+                     _interval(j, scale=1, digits=3), p_text(j["p"]), p_text(j["p_holm"])]  # fmt: skip
+            lines.append("| " + " | ".join(cells) + " |")
     if missing:
         lines += ["", f"Not yet recorded for every seed {list(cfg.seeds)}: {', '.join(missing)}."]
-    return "\n".join(lines), {"rows": rows, "missing": missing}
+    return "\n".join(lines), {"rows": rows, "comparisons": comparisons, "missing": missing}
 
 
-def _interval(d: dict) -> str:
-    """A difference {"mean", "ci95"} in percentage points."""
-    return f"{_fmt(d['mean'], sign=True)} [{_fmt(d['ci95'][0], sign=True)}, {_fmt(d['ci95'][1], sign=True)}]"
+def _tested(vs: dict) -> list[str]:
+    """A success comparison's cells: paired over seeds, p, Holm p, pooled, McNemar p."""
+    s, p = vs["seeds"], vs["pooled"]
+    return [_interval(s), p_text(s["p"]), p_text(s.get("p_holm")), _interval(p), p_text(p["mcnemar"]["p"])]
+
+
+def _interval(d: dict, scale: float = 100, digits: int = 1) -> str:
+    """A difference {"mean", "ci95"}: in percentage points, or at SCALE with DIGITS."""
+    lo, hi = d["ci95"]
+    return (f"{_fmt(d['mean'], scale, True, digits)} [{_fmt(lo, scale, True, digits)}, "
+            f"{_fmt(hi, scale, True, digits)}]")  # fmt: skip
 
 
 def _outcomes(run: dict) -> tuple[list, np.ndarray]:
@@ -323,11 +332,7 @@ def _outcomes(run: dict) -> tuple[list, np.ndarray]:
 
 def _row(model: str, condition: Condition, per_seed: list[dict], base: list[dict] | None, base_condition: Condition,
          cfg: DelayConfig) -> dict:  # fmt: skip
-    read = [_outcomes(r) for r in per_seed]
-    configs = read[0][0]
-    if any(c != configs for c, _ in read):
-        raise RecordError(f"{model} {condition.name}: the seeds' records hold different episode configurations")
-    a = np.stack([o for _, o in read])
+    configs, a = _stacked(per_seed, f"{model} {condition.name}")
     rates = a.mean(axis=1).tolist()
     m, lo, hi = mean_interval(rates)
     jumps = [r["jumps"] for r in per_seed]
@@ -337,16 +342,56 @@ def _row(model: str, condition: Condition, per_seed: list[dict], base: list[dict
            {"switch": None, "within": None, "ratio": None},
            "held_per_episode": sum(r["held"] for r in per_seed) / a.size}  # fmt: skip
     if base is not None:
-        read = [_outcomes(r) for r in base]
-        if any(c != configs for c, _ in read):
-            raise RecordError(f"{model} {condition.name} and {base_condition.name} hold different episode "
-                              "configurations")  # fmt: skip
-        b = np.stack([o for _, o in read])
-        strata = [t for t, _ in configs]
-        pooled = paired_bootstrap(a, b, strata, cfg.resamples) | {"mcnemar": mcnemar_exact(a, b)}
-        row["vs"] = {"against": f"sync d={base_condition.delay}", "seeds": paired_over_seeds(rates, b.mean(axis=1)
-                     .tolist()), "pooled": pooled}  # fmt: skip
+        row["vs"] = {"against": f"sync d={base_condition.delay}"} | _paired(
+            per_seed, base, f"{model} {condition.name} and {base_condition.name}", cfg
+        )
     return row
+
+
+def _stacked(per_seed: list[dict], what: str) -> tuple[list, np.ndarray]:
+    """Each seed's outcomes -> (the configurations, seeds x configurations successes)."""
+    read = [_outcomes(r) for r in per_seed]
+    configs = read[0][0]
+    if any(c != configs for c, _ in read):
+        raise RecordError(f"{what}: the seeds' records hold different episode configurations")
+    return configs, np.stack([o for _, o in read])
+
+
+def _paired(a_runs: list[dict], b_runs: list[dict], what: str, cfg: DelayConfig) -> dict:
+    """Success of A against B, paired by seed and configuration: {"seeds": t over seeds, "pooled": bootstrap +
+    McNemar}."""
+    configs, a = _stacked(a_runs, what)
+    configs_b, b = _stacked(b_runs, what)
+    if configs_b != configs:
+        raise RecordError(f"{what} hold different episode configurations")
+    pooled = paired_bootstrap(a, b, [t for t, _ in configs], cfg.resamples) | {"mcnemar": mcnemar_exact(a, b)}
+    return {"seeds": paired_over_seeds(a.mean(axis=1).tolist(), b.mean(axis=1).tolist()), "pooled": pooled}
+
+
+def _switch_jump(run: dict) -> float:
+    """One evaluation's mean jump at chunk switches."""
+    j = run["jumps"]
+    return j["switch_sum"] / j["switch_n"] if j and j["switch_n"] else float("nan")
+
+
+def _comparisons(model: str, runs: dict[Condition, list[dict]], cfg: DelayConfig) -> list[dict]:
+    """The pairs RTC is judged by, among MODEL's fully recorded conditions: each rtc row against naive at its
+    delay (d > 0), and the head_only reference against ear_and_head at each delay."""
+    pairs = []
+    for c in runs:
+        if c.execution == "rtc" and c.delay > 0:
+            pairs.append((c, Condition("naive", c.delay)))
+        if c.rtc_reference == "head_only":
+            pairs.append((c, Condition("rtc", c.delay, "ear_and_head")))
+    out = []
+    for a, b in pairs:
+        if b not in runs:
+            continue
+        jumps = paired_over_seeds([_switch_jump(r) for r in runs[a]], [_switch_jump(r) for r in runs[b]])
+        out.append({"model": model, "condition": a.name, "label": a.label, "delay": a.delay, "against": b.label,
+                    "against_condition": b.name, "success": _paired(runs[a], runs[b], f"{model} {a.name} and "
+                    f"{b.name}", cfg), "switch_jump": {"seeds": jumps}})  # fmt: skip
+    return out
 
 
 def delay(cfg: DelayConfig, progress: bool = True) -> dict:
@@ -392,10 +437,12 @@ DELAY_NOTES = (
     "every request, naive and rtc keep executing the previous chunk and switch to the new one at its step d (the "
     "first chunk of an episode is waited for in every mode). Success: mean over seeds with a Student-t 95% "
     "interval; vs: the row it is paired with by seed and configuration (sync at the same d; sync rows: sync at "
-    "d=0); paired over seeds: t over the seeds' success differences, Holm-adjusted across the table; pooled: "
-    "two-way bootstrap over seeds and configurations and McNemar's exact p over all pairs (counts a seed's luck as "
-    "evidence). Jumps: mean |a_t - a_{t-1}| over the 4 action dims at chunk switches and within chunks, pooled "
-    "over every seed's episodes, held steps left out; held steps: per episode."
+    "d=0); paired over seeds: t over the seeds' success differences; pooled: two-way bootstrap over seeds and "
+    "configurations and McNemar's exact p over all pairs (counts a seed's luck as evidence). Jumps: mean "
+    "|a_t - a_{t-1}| over the 4 action dims at chunk switches and within chunks, pooled over every seed's "
+    "episodes, held steps left out; held steps: per episode. The second table pairs rtc with naive at the same d, "
+    "and the head_only reference with ear_and_head, in success and in each seed's jump at switches (t over the "
+    "seeds' differences, the jump in action units). Holm adjusts every seed-level p of both tables as one family."
 )
 
 
