@@ -123,10 +123,17 @@ def test_the_report_pairs_each_condition_with_sync_at_its_delay(tmp_path):
     record = json.loads((tmp_path / "acot-scratch-llm_frozen_seed2.json").read_text())
     del record["conditions"]["sync_d2"]
     (tmp_path / "acot-scratch-llm_frozen_seed2.json").write_text(json.dumps(record))
+    # A seed whose episodes never switched chunks has no switch jump: the comparison shows none and leaves Holm.
+    record = json.loads((tmp_path / "pi05-scratch-llm_trained_seed1.json").read_text())
+    record["conditions"]["naive_d2"]["jumps"] |= {"switch_sum": 0.0, "switch_n": 0}
+    (tmp_path / "pi05-scratch-llm_trained_seed1.json").write_text(json.dumps(record))
     records = {p.stem: read_delay_record(p) for p in tmp_path.iterdir()}
     table, numbers = delay_tables(cfg, records)
     assert numbers["missing"] == ["acot sync_d2"] and "Not yet recorded for every seed [0, 1, 2]: acot sync_d2" in table
     assert "vs" not in {(r["model"], r["condition"]): r for r in numbers["rows"]}[("acot", "naive_d2")]
+    rtc = next(c for c in numbers["comparisons"] if c["model"] == "pi05")
+    assert rtc["switch_jump"]["seeds"] is None and rtc["success"]["seeds"]["p_holm"] is not None
+    assert next(x for x in table.splitlines() if x.startswith("| pi05 | 2 | rtc | naive |")).endswith("| - | - | - |")
 
 
 def test_the_docs_block_rebuilds_from_records_or_says_there_are_none(tmp_path):

@@ -283,7 +283,7 @@ def delay_tables(cfg: DelayConfig, records: dict[str, dict]) -> tuple[str, dict]
             rows.append(_row(model, condition, per_seed, runs.get(base) if base != condition else None, base, cfg))
         comparisons += _comparisons(model, runs, cfg)
     family = [r["vs"]["seeds"] for r in rows if r.get("vs")]
-    family += [c[k]["seeds"] for c in comparisons for k in ("success", "switch_jump")]
+    family += [c[k]["seeds"] for c in comparisons for k in ("success", "switch_jump") if c[k]["seeds"]]
     for test, p in zip(family, holm([t["p"] for t in family]), strict=True):
         test["p_holm"] = p
     head = ("| model | d | execution | success [95% CI] | vs | paired over seeds [95% CI] | p | Holm p | pooled "
@@ -304,8 +304,8 @@ def delay_tables(cfg: DelayConfig, records: dict[str, dict]) -> tuple[str, dict]
                   "|" + "---|" * 12]  # fmt: skip
         for c in comparisons:
             j = c["switch_jump"]["seeds"]
-            cells = [c["model"], str(c["delay"]), c["label"], c["against"], *_tested(c["success"]),
-                     _interval(j, scale=1, digits=3), p_text(j["p"]), p_text(j["p_holm"])]  # fmt: skip
+            jump = ["-"] * 3 if j is None else [_interval(j, scale=1, digits=3), p_text(j["p"]), p_text(j["p_holm"])]
+            cells = [c["model"], str(c["delay"]), c["label"], c["against"], *_tested(c["success"]), *jump]
             lines.append("| " + " | ".join(cells) + " |")
     if missing:
         lines += ["", f"Not yet recorded for every seed {list(cfg.seeds)}: {', '.join(missing)}."]
@@ -332,7 +332,7 @@ def _outcomes(run: dict) -> tuple[list, np.ndarray]:
 
 def _row(model: str, condition: Condition, per_seed: list[dict], base: list[dict] | None, base_condition: Condition,
          cfg: DelayConfig) -> dict:  # fmt: skip
-    configs, a = _stacked(per_seed, f"{model} {condition.name}")
+    _, a = _stacked(per_seed, f"{model} {condition.name}")
     rates = a.mean(axis=1).tolist()
     m, lo, hi = mean_interval(rates)
     jumps = [r["jumps"] for r in per_seed]
@@ -387,7 +387,8 @@ def _comparisons(model: str, runs: dict[Condition, list[dict]], cfg: DelayConfig
     for a, b in pairs:
         if b not in runs:
             continue
-        jumps = paired_over_seeds([_switch_jump(r) for r in runs[a]], [_switch_jump(r) for r in runs[b]])
+        ja, jb = [_switch_jump(r) for r in runs[a]], [_switch_jump(r) for r in runs[b]]
+        jumps = paired_over_seeds(ja, jb) if np.isfinite(ja + jb).all() else None  # a run without switches: none
         out.append({"model": model, "condition": a.name, "label": a.label, "delay": a.delay, "against": b.label,
                     "against_condition": b.name, "success": _paired(runs[a], runs[b], f"{model} {a.name} and "
                     f"{b.name}", cfg), "switch_jump": {"seeds": jumps}})  # fmt: skip
