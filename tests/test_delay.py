@@ -103,8 +103,8 @@ def test_the_report_pairs_each_condition_with_sync_at_its_delay(tmp_path):
     assert rtc["success"]["pooled"]["mcnemar"]["a_only"] == 7 and rtc["success"]["pooled"]["mcnemar"]["b_only"] == 0
     assert rtc["switch_jump"]["seeds"]["per_seed"] == pytest.approx([-0.6] * 3)
     assert pairs[("acot", "rtc_head_only_d2", "rtc_ear_and_head_d2")]["success"]["seeds"]["mean"] == 0
-    line = next(x for x in table.splitlines() if x.startswith("| pi05 | 2 | rtc | naive |"))
-    assert line.startswith("| pi05 | 2 | rtc | naive | +29.2 [") and "| -0.600 [-0.600, -0.600] | 0 |" in line
+    line = next(x for x in table.splitlines() if x.startswith("| pi05 | 2 | rtc | naive |"))  # jump: sign-flip p
+    assert line.startswith("| pi05 | 2 | rtc | naive | +29.2 [") and "| -0.600 [-0.600, -0.600] | 0.25 |" in line
     # Holm over every seed-level p of both tables: the rows against sync (all but the two sync d=0 rows), then
     # each comparison's success and jump.
     tests = [r["vs"]["seeds"] for r in numbers["rows"] if "vs" in r]

@@ -90,6 +90,10 @@ def test_paired_over_seeds_is_scipys_paired_t_test():
     half = t.ppf(0.975, 2) * np.std(np.subtract(a, b), ddof=1) / np.sqrt(3)
     assert got["ci95"] == pytest.approx([got["mean"] - half, got["mean"] + half], abs=1e-3)
     assert paired_over_seeds([0.5], [0.4])["p"] is None
+    # Every seed's difference the same (here 2 of 150 each, up to rounding): no t; the exact sign-flip p.
+    equal = paired_over_seeds([59 / 150, 88 / 150, 61 / 150], [57 / 150, 86 / 150, 59 / 150])
+    assert equal["mean"] == pytest.approx(2 / 150) and equal["p"] == 2 / 2**3
+    assert paired_over_seeds([0.3, 0.5], [0.3, 0.5])["p"] == 1.0
     with pytest.raises(ValueError, match="paired seeds"):
         paired_over_seeds([0.5, 0.6], [0.4])
 

@@ -152,7 +152,9 @@ def student_t_two_sided_p(t: float, df: int) -> float:
 def paired_over_seeds(a: list[float], b: list[float]) -> dict:
     """Seed-level paired comparison of two rows (one rate per training seed, paired by seed): the mean of the
     per-seed differences a - b with its Student-t 95% interval and the paired t-test's two-sided p (df = seeds - 1;
-    p is None with one seed). The seed is the unit here, so a seed's luck is not counted as evidence."""
+    p is None with one seed). The seed is the unit here, so a seed's luck is not counted as evidence. Where every
+    seed's difference is the same (success counts tie often) the t statistic is undefined, and p is the exact
+    sign-flip test's instead: 1 for no difference, else 2 / 2^seeds, the smallest p so few seeds can give."""
     if len(a) != len(b) or not a:
         raise ValueError(f"paired seeds: {len(a)} and {len(b)} rates")
     d = np.asarray(a, dtype=np.float64) - np.asarray(b, dtype=np.float64)
@@ -160,11 +162,10 @@ def paired_over_seeds(a: list[float], b: list[float]) -> dict:
     p = None
     if len(d) > 1:
         sd = float(d.std(ddof=1))
-        p = (
-            (1.0 if mean == 0 else 0.0)
-            if sd == 0
-            else student_t_two_sided_p(mean / (sd / math.sqrt(len(d))), len(d) - 1)
-        )
+        if sd <= 1e-12 * max(1.0, abs(mean)):  # equal differences, up to the rates' rounding
+            p = 1.0 if abs(mean) <= 1e-12 else 2.0 / 2 ** len(d)
+        else:
+            p = student_t_two_sided_p(mean / (sd / math.sqrt(len(d))), len(d) - 1)
     return {"mean": mean, "ci95": [lo, hi], "p": p, "seeds": len(d), "per_seed": d.tolist()}
 
 
