@@ -369,9 +369,8 @@ def _paired(a_runs: list[dict], b_runs: list[dict], what: str, cfg: DelayConfig)
 
 
 def _switch_jump(run: dict) -> float:
-    """One evaluation's mean jump at chunk switches."""
-    j = run["jumps"]
-    return j["switch_sum"] / j["switch_n"] if j and j["switch_n"] else float("nan")
+    """One evaluation's mean jump at chunk switches (NaN without any)."""
+    return pooled_jumps([run["jumps"]])["switch"] if run["jumps"] else float("nan")
 
 
 def _comparisons(model: str, runs: dict[Condition, list[dict]], cfg: DelayConfig) -> list[dict]:
