@@ -17,6 +17,7 @@ from acot.experiments.delay import (
     conditions,
     delay,
     delay_block,
+    delay_reading,
     delay_tables,
     read_delay_record,
 )
@@ -119,6 +120,24 @@ def test_the_report_pairs_each_condition_with_sync_at_its_delay(tmp_path):
     line = next(x for x in table.splitlines() if x.startswith("| pi05 | 2 | naive |"))
     assert "| sync d=2 | -29.2 [" in line and line.endswith("| 0.900 | 0.200 | 4.50 | 0.0 |")
     assert "| acot | 2 | rtc (ear_and_head) |" in table
+    # The reading under the tables comes from these numbers: Holm's survivors, sync's loss, and per kind of
+    # comparison its success range and how many comparisons lower the switch jump on every seed.
+    reading = table.splitlines()[-1]
+    assert reading.startswith("Reading (generated from the numbers above): 0 of the 20 seed-level tests have Holm")
+    assert "Sync's success against sync at d=0: pi05 d=2 -25.0, acot d=2 -25.0 points." in reading
+    assert ("pi05 rtc against naive (1 comparison): success +29.2 points, unadjusted seed-level p <= 0.05 in 1 of 1; "
+            "jump at switches -0.600 per seed, the first's lower on every seed in 1 of 1.") in reading  # fmt: skip
+    assert "acot head_only against ear_and_head (2 comparisons): success +0.0 points" in reading
+    assert "+0.000 per seed, the first's lower on every seed in 0 of 2." in reading
+    assert "acot rtc against naive (2 comparisons): success +29.2 points" in reading
+    loose = delay_reading(numbers, 20, alpha=0.5)  # naive vs sync and rtc vs naive: Holm p 0.4
+    assert loose.startswith(
+        "Reading (generated from the numbers above): 5 of the 20 seed-level tests have Holm p <= 0.5: "
+    )
+    assert (
+        "pi05 naive d=2 vs sync d=2 (success); acot naive d=2 vs sync d=2 (success); pi05 rtc vs naive d=2 (success)"
+        in loose
+    )
     # A condition some seed lacks is named, not shown; its comparisons are left out.
     record = json.loads((tmp_path / "acot-scratch-llm_frozen_seed2.json").read_text())
     del record["conditions"]["sync_d2"]
@@ -130,6 +149,7 @@ def test_the_report_pairs_each_condition_with_sync_at_its_delay(tmp_path):
     records = {p.stem: read_delay_record(p) for p in tmp_path.iterdir()}
     table, numbers = delay_tables(cfg, records)
     assert numbers["missing"] == ["acot sync_d2"] and "Not yet recorded for every seed [0, 1, 2]: acot sync_d2" in table
+    assert "Reading" not in table  # no reading of a partial grid
     assert "vs" not in {(r["model"], r["condition"]): r for r in numbers["rows"]}[("acot", "naive_d2")]
     rtc = next(c for c in numbers["comparisons"] if c["model"] == "pi05")
     assert rtc["switch_jump"]["seeds"] is None and rtc["success"]["seeds"]["p_holm"] is not None

@@ -309,7 +309,61 @@ def delay_tables(cfg: DelayConfig, records: dict[str, dict]) -> tuple[str, dict]
             lines.append("| " + " | ".join(cells) + " |")
     if missing:
         lines += ["", f"Not yet recorded for every seed {list(cfg.seeds)}: {', '.join(missing)}."]
-    return "\n".join(lines), {"rows": rows, "comparisons": comparisons, "missing": missing}
+    numbers = {"rows": rows, "comparisons": comparisons, "missing": missing}
+    if not missing:
+        lines += ["", delay_reading(numbers, len(family))]
+    return "\n".join(lines), numbers
+
+
+def delay_reading(numbers: dict, tests: int, alpha: float = 0.05) -> str:
+    """What the tables say, from their numbers (so the docs' reading is generated, not typed): the seed-level
+    tests that survive Holm, sync's loss at each delay, and per kind of comparison the range of its success
+    differences (how many with an unadjusted seed-level p at most ALPHA) and of the seeds' jump differences, with
+    how many comparisons lower the jump on every seed."""
+    rows, comparisons = numbers["rows"], numbers["comparisons"]
+
+    def below(test: dict | None, key: str) -> bool:
+        return test is not None and test.get(key) is not None and test[key] <= alpha
+
+    found = [f"{r['model']} {r['label']} d={r['delay']} vs {r['vs']['against']} (success)" for r in rows
+             if r.get("vs") and below(r["vs"]["seeds"], "p_holm")]  # fmt: skip
+    found += [f"{c['model']} {c['label']} vs {c['against']} d={c['delay']} ({what.replace('_', ' ')})"
+              for c in comparisons for what in ("success", "switch_jump")
+              if below(c[what]["seeds"], "p_holm")]  # fmt: skip
+    out = [
+        f"Reading (generated from the numbers above): {len(found)} of the {tests} seed-level tests "
+        f"{'has' if len(found) == 1 else 'have'} Holm p <= {alpha:g}{': ' + '; '.join(found) if found else ''}."
+    ]
+    sync = [r for r in rows if r["condition"].startswith("sync") and r.get("vs")]
+    if sync:
+        out.append(
+            "Sync's success against sync at d=0: "
+            + ", ".join(f"{r['model']} d={r['delay']} {_fmt(r['vs']['seeds']['mean'], sign=True)}" for r in sync)
+            + " points."
+        )
+    kinds = {}
+    for c in comparisons:
+        kind = "rtc against naive" if c["against_condition"].startswith("naive") else "head_only against ear_and_head"
+        kinds.setdefault(f"{c['model']} {kind}", []).append(c)
+    for kind, group in kinds.items():
+        success = [c["success"]["seeds"] for c in group]
+        text = (f"{kind} ({len(group)} comparison{'s' * (len(group) > 1)}): success "
+                f"{_span([s['mean'] for s in success], 100, 1)} points, unadjusted seed-level p <= {alpha:g} in "
+                f"{sum(below(s, 'p') for s in success)} of {len(group)}")  # fmt: skip
+        jumps = [c["switch_jump"]["seeds"] for c in group if c["switch_jump"]["seeds"]]
+        if jumps:
+            seeds = [d for j in jumps for d in j["per_seed"]]
+            lower = sum(all(d < 0 for d in j["per_seed"]) for j in jumps)
+            text += (f"; jump at switches {_span(seeds, 1, 3)} per seed, the first's lower on every seed in {lower} "
+                     f"of {len(jumps)}")  # fmt: skip
+        out.append(text + ".")
+    return " ".join(out)
+
+
+def _span(values: list[float], scale: float, digits: int) -> str:
+    """The range of signed VALUES at SCALE ("+1.0 to +4.3"), or the one value they all print as."""
+    lo, hi = _fmt(min(values), scale, True, digits), _fmt(max(values), scale, True, digits)
+    return lo if lo == hi else f"{lo} to {hi}"
 
 
 def _tested(vs: dict) -> list[str]:
