@@ -279,3 +279,27 @@ def test_a_new_condition_needs_the_checkpoint_and_no_train_never_trains(finished
     numbers = delay(dataclasses.replace(more, train=False), progress=False)["numbers"]
     assert ran == ["sync_d3", "naive_d3", "rtc_d3"]
     assert len(numbers["rows"]) == 8 and np.isfinite(numbers["rows"][-1]["success"]["mean"])
+
+
+def test_every_committed_delay_record_resolves_to_its_cell_and_conditions():
+    """Each record in results/research/delay/ is the default `acot grid delay` cell its name says: its key is the
+    grid cell's, it holds every condition of its model with that condition's settings, each on the same 150
+    configurations, with the jumps measured."""
+    cfg = DelayConfig()
+    folder = Path(__file__).parent.parent / "results" / "research" / "delay"
+    records = sorted(folder.glob("*_seed*.json"))
+    assert {p.stem for p in records} == {cfg.cell(m, s).folder for m in cfg.models for s in cfg.seeds}
+    configs = None
+    for path in records:
+        record = read_delay_record(path)
+        key = record["key"]
+        cell = cfg.cell(key["model"], key["seed"])
+        assert cell.folder == record["cell"] == path.stem
+        assert cell_key(cfg.grid(), cell, "scratch", key["data"], None) == key, path.name
+        want = {c.name: c.settings() for c in conditions(cfg, key["model"])}
+        assert {name: run["settings"] for name, run in record["conditions"].items()} == want, path.name
+        for name, run in record["conditions"].items():
+            pairs = sorted((t, e) for t, e, _ in run["outcomes"])
+            configs = configs or pairs
+            assert pairs == configs and len(pairs) == len(cfg.tasks) * cfg.budget.eval_episodes, (path.name, name)
+            assert run["jumps"] is not None and run["jumps"]["switch_n"] > 0, (path.name, name)
