@@ -334,7 +334,7 @@ def delay_reading(numbers: dict, tests: int, alpha: float = 0.05) -> str:
         f"Reading (generated from the numbers above): {len(found)} of the {tests} seed-level tests "
         f"{'has' if len(found) == 1 else 'have'} Holm p <= {alpha:g}{': ' + '; '.join(found) if found else ''}."
     ]
-    sync = [r for r in rows if r["condition"].startswith("sync") and r.get("vs")]
+    sync = [r for r in rows if r["settings"]["execution"] == "sync" and r.get("vs")]
     if sync:
         out.append(
             "Sync's success against sync at d=0: "
@@ -343,8 +343,7 @@ def delay_reading(numbers: dict, tests: int, alpha: float = 0.05) -> str:
         )
     kinds = {}
     for c in comparisons:
-        kind = "rtc against naive" if c["against_condition"].startswith("naive") else "head_only against ear_and_head"
-        kinds.setdefault(f"{c['model']} {kind}", []).append(c)
+        kinds.setdefault(f"{c['model']} {c['kind']}", []).append(c)
     for kind, group in kinds.items():
         success = [c["success"]["seeds"] for c in group]
         text = (f"{kind} ({len(group)} comparison{'s' * (len(group) > 1)}): success "
@@ -433,18 +432,18 @@ def _comparisons(model: str, runs: dict[Condition, list[dict]], cfg: DelayConfig
     pairs = []
     for c in runs:
         if c.execution == "rtc" and c.delay > 0:
-            pairs.append((c, Condition("naive", c.delay)))
+            pairs.append((c, Condition("naive", c.delay), "rtc against naive"))
         if c.rtc_reference == "head_only":
-            pairs.append((c, Condition("rtc", c.delay, "ear_and_head")))
+            pairs.append((c, Condition("rtc", c.delay, "ear_and_head"), "head_only against ear_and_head"))
     out = []
-    for a, b in pairs:
+    for a, b, kind in pairs:
         if b not in runs:
             continue
         ja, jb = [_switch_jump(r) for r in runs[a]], [_switch_jump(r) for r in runs[b]]
         jumps = paired_over_seeds(ja, jb) if np.isfinite(ja + jb).all() else None  # a run without switches: none
-        out.append({"model": model, "condition": a.name, "label": a.label, "delay": a.delay, "against": b.label,
-                    "against_condition": b.name, "success": _paired(runs[a], runs[b], f"{model} {a.name} and "
-                    f"{b.name}", cfg), "switch_jump": {"seeds": jumps}})  # fmt: skip
+        out.append({"model": model, "kind": kind, "condition": a.name, "label": a.label, "delay": a.delay,
+                    "against": b.label, "against_condition": b.name, "success": _paired(runs[a], runs[b],
+                    f"{model} {a.name} and {b.name}", cfg), "switch_jump": {"seeds": jumps}})  # fmt: skip
     return out
 
 
